@@ -1,0 +1,150 @@
+"""Warp inference fits known instances back, is deterministic, and rejects bad clouds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from warpgrasp.models.shape import procedural
+from warpgrasp.models.shape.inference import FitConfig, ShapeFitter, fit_shape
+from warpgrasp.models.shape.learning import sample_surface
+from warpgrasp.models.shape.rotations import axis_angle, random_rotations
+from warpgrasp.models.zoo import load_model
+
+
+def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
+    return 500.0 * (cKDTree(a).query(b)[0].mean() + cKDTree(b).query(a)[0].mean())
+
+
+def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = (np.trace(a.T @ b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+@pytest.fixture(scope="module")
+def mug_model():
+    return load_model("mug")
+
+
+def known_instance(model, rng: np.random.Generator, rotation: np.ndarray):
+    """A mesh of the model at a known latent, moved by a known pose, and its truth."""
+    latent = rng.normal(size=model.num_components) * np.sqrt(model.explained_variance) * 0.8
+    verts, faces = model.instance_mesh(latent)
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = [0.1, -0.05, 0.6]
+    truth = (model.instance_points(latent) @ rotation.T) + pose[:3, 3]
+    mesh.apply_transform(pose)
+    return mesh, pose, truth
+
+
+@pytest.mark.parametrize("mode", ["upright", "so3"])
+def test_known_instance_is_fitted_back(mug_model, mode: str) -> None:
+    rng = np.random.default_rng(7)
+    rot = axis_angle([0, 0, 1], 2.0) if mode == "upright" else random_rotations(1, rng)[0]
+    mesh, pose, truth = known_instance(mug_model, rng, rot)
+    up = rot @ np.array([0.0, 0.0, 1.0])
+    cloud = sample_surface(mesh, 2000, seed=3) + rng.normal(scale=0.0005, size=(2000, 3))
+    fit = ShapeFitter(mug_model, FitConfig(mode=mode)).fit(cloud, up=up)
+    assert chamfer_mm(fit.completed, truth) < 3.0
+    # the handle breaks the mug's symmetry, so the pose itself must come back
+    assert rotation_error_deg(fit.pose[:3, :3], pose[:3, :3]) < 8.0
+    assert np.linalg.norm(fit.pose[:3, 3] - pose[:3, 3]) < 0.006
+    np.testing.assert_allclose(fit.scale, 1.0, atol=0.08)
+    assert fit.observed_chamfer_m < 0.002
+    assert fit.vertices.shape == (mug_model.num_vertices, 3)
+
+
+def test_partial_view_of_held_out_mug_is_completed(mug_model) -> None:
+    rng = np.random.default_rng(11)
+    mesh = procedural.generate("mug", procedural.HELD_OUT_SEED_START + 5)
+    full = sample_surface(mesh, 5000, seed=0)
+    cloud = procedural.partial_view(mesh, 2000, rng, view_dir=[0.4, 0.7, -0.6])
+    fit = fit_shape(mug_model, cloud, up=np.array([0.0, 0.0, 1.0]), mode="upright")
+    partial_alone = chamfer_mm(cloud, full)
+    assert chamfer_mm(fit.completed, full) < min(5.0, partial_alone)
+    np.testing.assert_allclose(fit.extents, mesh.extents, atol=0.015)
+
+
+def test_fit_is_deterministic_per_seed(mug_model) -> None:
+    rng = np.random.default_rng(2)
+    cloud = procedural.partial_view(procedural.generate("mug", 10_001), 800, rng)
+    a = fit_shape(mug_model, cloud, seed=4, mode="so3")
+    b = fit_shape(mug_model, cloud, seed=4, mode="so3")
+    np.testing.assert_array_equal(a.pose, b.pose)
+    np.testing.assert_array_equal(a.latent, b.latent)
+
+
+@pytest.mark.parametrize("mode", ["hemisphere", "upright"])
+def test_up_constrained_modes_keep_the_model_upright(mug_model, mode: str) -> None:
+    rng = np.random.default_rng(5)
+    up = np.array([0.0, -0.6, -0.8])  # a camera looking down at a table: up is -y, -z-ish
+    rot = np.linalg.qr(np.column_stack([np.cross(up, [1, 0, 0]), up, [1, 0, 0]]))[0]
+    mesh = procedural.generate("mug", 10_002)
+    align = np.eye(4)
+    from warpgrasp.models.shape.rotations import align_vectors
+
+    align[:3, :3] = align_vectors([0, 0, 1], up)
+    mesh.apply_transform(align)
+    cloud = procedural.partial_view(mesh, 1500, rng)
+    fit = fit_shape(mug_model, cloud, up=up, mode=mode)
+    model_up_in_cloud = fit.pose[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    limit = 10.5 if mode == "upright" else 90.0
+    assert np.degrees(np.arccos(np.clip(model_up_in_cloud @ up, -1, 1))) < limit
+    del rot
+
+
+@pytest.mark.parametrize(
+    ("cloud", "kwargs", "message"),
+    [
+        (np.zeros((100, 2)), {}, r"must be \(N, 3\)"),
+        (np.full((50, 3), np.nan), {}, "finite points"),
+        (np.random.default_rng(0).normal(size=(5, 3)), {}, "at least 10"),
+        (
+            np.random.default_rng(0).normal(size=(100, 3)) * 0.05,
+            {"mode": "upright"},
+            "up direction",
+        ),
+        (
+            np.random.default_rng(0).normal(size=(100, 3)) * 0.05,
+            {"mode": "sideways"},
+            "mode must be",
+        ),
+    ],
+)
+def test_bad_clouds_are_rejected(mug_model, cloud, kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        fit_shape(mug_model, cloud, **kwargs)
+
+
+# the real segmented clouds of a UR5 setup (table frame, z up): (scene, key, category, mode);
+# the mugs hang on a tree by their handles, so they are not upright
+REAL = [
+    ("mug_tree_0", "mug", "mug", "so3"),
+    ("mug_tree_1", "mug", "mug", "so3"),
+    ("bowl_on_mug_0", "bowl", "bowl", "upright"),
+    ("bowl_on_mug_1", "bowl", "bowl", "upright"),
+    ("bottle_in_box_0", "bottle", "bottle", "upright"),
+]
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize(("scene", "key", "category", "mode"), REAL)
+def test_real_clouds_are_explained(shared_data: Path, scene: str, key: str, category: str, mode: str) -> None:
+    with np.load(shared_data / "clouds" / f"{scene}.npz") as data:
+        cloud = data[key].astype(np.float64)
+    fit = fit_shape(load_model(category), cloud, up=np.array([0.0, 0.0, 1.0]), mode=mode)
+    # one-sided Chamfer, observed points -> the completed object's surface (its mesh)
+    surface = trimesh.Trimesh(fit.vertices, fit.faces, process=False)
+    d = trimesh.proximity.closest_point(surface, cloud)[1]
+    assert d.mean() < 0.003
+    obs_extent = cloud.max(0) - cloud.min(0)
+    completed_extent = fit.completed.max(0) - fit.completed.min(0)
+    # plausible: about as big as what was seen (minus noise), not absurdly bigger
+    assert np.all(completed_extent > obs_extent * 0.8 - 0.005)
+    assert np.all(completed_extent < obs_extent * 2.0 + 0.03)

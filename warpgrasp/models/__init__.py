@@ -1,0 +1,1 @@
+"""Learned and geometric building blocks. Nothing here imports pipelines, service or clients."""

@@ -1,0 +1,71 @@
+"""Rebuild the bundled category models from procedural meshes: ``python -m warpgrasp.models.zoo.build``.
+
+Deterministic: the same code gives the same files (seeds [0, TRAIN_SEEDS) of each generator).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from tqdm import tqdm
+
+from ..shape import procedural
+from ..shape.learning import LearnConfig, learn_shape_model
+from . import ZOO_DIR
+
+
+def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> None:
+    for category in categories:
+        t0 = time.perf_counter()
+        meshes = [procedural.generate(category, seed) for seed in range(num_meshes)]
+        with tqdm(total=num_meshes, desc=f"learn {category}", unit="mesh") as bar:
+
+            def progress(done: int, total: int, stage: str) -> None:
+                bar.total = total
+                bar.n = done
+                bar.set_postfix_str(stage.split(" (")[0])
+                bar.refresh()
+
+            model = learn_shape_model(meshes, category, LearnConfig(), progress=progress)
+        model.metadata["procedural_seeds"] = [0, num_meshes]
+        model.metadata["size_prior_m"] = {
+            k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
+        }
+        model.metadata["learn_seconds"] = round(time.perf_counter() - t0, 1)
+        out = model.save(ZOO_DIR / f"{category}.npz")
+        print(
+            f"{category}: {out} ({out.stat().st_size / 1e6:.2f} MB, {time.perf_counter() - t0:.0f} s)"
+        )
+
+
+def build_demos(categories: list[str]) -> None:
+    """Write the bundled demonstrations of each category to models/zoo/demos/."""
+    from . import load_model
+    from .demos import DEMO_DIR, build_bundled
+
+    DEMO_DIR.mkdir(exist_ok=True)
+    for category in categories:
+        for old in DEMO_DIR.glob(f"{category}.*.npz"):
+            old.unlink()
+        demos = build_bundled(load_model(category))
+        for demo in demos:
+            demo.save(DEMO_DIR / f"{demo.name}.npz")
+        print(
+            f"{category}: {len(demos)} demonstrations ({', '.join(sorted({d.name.split('@')[0] for d in demos}))})"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("categories", nargs="*", default=sorted(procedural.GENERATORS))
+    parser.add_argument("--meshes", type=int, default=procedural.TRAIN_SEEDS)
+    parser.add_argument("--demos-only", action="store_true", help="rebuild the demonstrations only")
+    args = parser.parse_args()
+    if not args.demos_only:
+        build(args.categories, args.meshes)
+    build_demos(args.categories)
+
+
+if __name__ == "__main__":
+    main()
