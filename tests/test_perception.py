@@ -1,0 +1,74 @@
+"""Perception: outlier filtering, and the weight-free default on scenes with known truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warpgrasp.frames import RGBDFrame
+from warpgrasp.pipelines.clouds import clean_cloud
+from warpgrasp.pipelines.perception import Perception
+from warpgrasp.synthetic import D435_640, tabletop_scene
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_dbscan_cleaning_drops_planted_outliers_and_keeps_the_object() -> None:
+    rng = np.random.default_rng(0)
+    # an object's visible surface: a 3 cm sphere cap 70 cm away, 2 mm apart
+    sphere = rng.normal(size=(3000, 3))
+    sphere = 0.03 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    obj = sphere[sphere[:, 2] < 0] + np.array([0.0, 0.0, 0.7])
+    far = rng.uniform(-0.3, 0.3, size=(60, 3)) + np.array([0.0, 0.0, 1.2])  # scattered flying pixels
+    speck = rng.normal(size=(40, 3)) * 0.002 + np.array([0.15, 0.0, 0.7])  # a separate speck
+    pts = np.vstack([obj, far, speck])
+    keep = clean_cloud(pts, D435_640)
+    n = len(obj)
+    assert keep[:n].mean() > 0.95
+    assert not keep[n:].any()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_default_segments_synthetic_tabletops(seed: int) -> None:
+    cats = ["mug", "box", "bottle", "bowl", "cup"]
+    scene = tabletop_scene(cats, seed=seed, distance=0.85)
+    res = Perception()(scene.frame)
+    assert res.plane is not None
+    up_world = scene.camera_pose[:3, :3] @ res.plane.normal
+    assert up_world[2] > 0.99  # the table's normal, pointing up
+    assert len(res.objects) == len(cats)  # nothing split, nothing merged, nothing extra
+    for k in range(len(cats)):
+        truth = scene.masks == k
+        best = max(iou(o.mask, truth) for o in res.objects)
+        assert best > 0.8, (k, cats[k], best)
+
+
+def test_default_on_1280x720() -> None:
+    from warpgrasp.synthetic import D435_1280
+
+    scene = tabletop_scene(["can", "plate", "mug"], seed=3, camera=D435_1280, distance=0.9)
+    res = Perception()(scene.frame)
+    assert len(res.objects) == 3
+
+
+def test_max_objects_and_empty_table() -> None:
+    scene = tabletop_scene(["mug", "box", "cup"], seed=4)
+    assert len(Perception()(scene.frame, max_objects=2).objects) == 2
+    empty = tabletop_scene([], seed=5)
+    assert Perception()(empty.frame).objects == []
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize(
+    ("name", "count"), [("tabletop_00", 10), ("tabletop_04", 4), ("tabletop_07", 5)]
+)
+def test_real_tabletops(shared_data: Path, name: str, count: int) -> None:
+    frame = RGBDFrame.load(shared_data / "frames" / name)
+    res = Perception()(frame)
+    assert res.plane is not None
+    # real clutter: every object found, at most one spurious extra (reported in docs/BENCHMARKS.md)
+    assert count - 1 <= len(res.objects) <= count + 1

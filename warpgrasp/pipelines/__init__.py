@@ -1,0 +1,1 @@
+"""Frame -> objects -> shapes -> grasps, and replay of saved frames."""

@@ -1,0 +1,108 @@
+"""The perception stage: an RGB-D frame -> per-object clouds (camera frame) and the support
+plane. With a detector, its boxes (and SAM's masks, when configured) pick the objects; without
+one, the embedded geometric default (``tabletop``) does."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..frames import RGBDFrame
+from ..models.detectors.base import Detector
+from .clouds import CloudConfig, ObjectCloud, backproject, mask_to_cloud
+from .tabletop import SupportPlane, TabletopConfig, find_support_plane, segment_tabletop
+
+
+@dataclass
+class PerceptionResult:
+    objects: list[ObjectCloud]
+    plane: SupportPlane | None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class Perception:
+    """Frame -> objects. ``detector`` and ``segmenter`` are optional backends."""
+
+    def __init__(
+        self,
+        detector: Detector | None = None,
+        segmenter: object | None = None,
+        cloud_config: CloudConfig = CloudConfig(),
+        tabletop_config: TabletopConfig = TabletopConfig(),
+    ):
+        self.detector = detector
+        self.segmenter = segmenter
+        self.cloud_config = cloud_config
+        self.tabletop_config = tabletop_config
+
+    def __call__(
+        self, frame: RGBDFrame, classes: Sequence[str] | None = None, max_objects: int | None = None
+    ) -> PerceptionResult:
+        timings: dict[str, float] = {}
+        rng = np.random.default_rng(0)
+        t0 = time.perf_counter()
+        if self.detector is None:
+            seg = segment_tabletop(frame, self.tabletop_config)
+            timings["segment_ms"] = (time.perf_counter() - t0) * 1000
+            plane = seg.plane
+            objects = []
+            for mask in seg.masks:
+                obj = mask_to_cloud(frame, mask, self.cloud_config, rng)
+                if obj is not None:
+                    objects.append(obj)
+        else:
+            plane = self._plane(frame)
+            timings["plane_ms"] = (time.perf_counter() - t0) * 1000
+            t1 = time.perf_counter()
+            dets = self.detector.detect(frame.color, list(classes or []))
+            timings["detect_ms"] = (time.perf_counter() - t1) * 1000
+            t1 = time.perf_counter()
+            if self.segmenter is not None and len(dets):
+                masks, _ = self.segmenter.segment(frame.color, dets.boxes)  # type: ignore[attr-defined]
+            else:
+                masks = (
+                    np.stack([_box_mask(b, frame.depth.shape) for b in dets.boxes])
+                    if len(dets)
+                    else []
+                )
+            timings["segment_ms"] = (time.perf_counter() - t1) * 1000
+            objects = []
+            off_table = self._off_table(frame, plane)
+            for mask, score, label in zip(masks, dets.scores, dets.labels, strict=True):
+                obj = mask_to_cloud(
+                    frame, mask & off_table, self.cloud_config, rng, label=label, score=float(score)
+                )
+                if obj is not None:
+                    objects.append(obj)
+        timings["clouds_ms"] = (time.perf_counter() - t0) * 1000 - sum(timings.values())
+        objects.sort(key=lambda o: -o.score * o.num_points)
+        if max_objects is not None:
+            objects = objects[:max_objects]
+        return PerceptionResult(objects, plane, timings)
+
+    def _plane(self, frame: RGBDFrame) -> SupportPlane | None:
+        depth = frame.depth_m
+        pts, _ = backproject(
+            np.where(depth <= self.tabletop_config.max_depth_m, depth, 0.0), frame.camera
+        )
+        return find_support_plane(pts, self.tabletop_config)[0] if len(pts) else None
+
+    def _off_table(self, frame: RGBDFrame, plane: SupportPlane | None) -> np.ndarray:
+        """Pixels that are not the support plane (so a box mask keeps the object, not the table)."""
+        h, w = frame.depth.shape
+        if plane is None:
+            return np.ones((h, w), dtype=bool)
+        pts, pix = backproject(frame.depth_m, frame.camera)
+        keep = np.ones(h * w, dtype=bool)
+        keep[pix[plane.height(pts) <= self.tabletop_config.min_height_m]] = False
+        return keep.reshape(h, w)
+
+
+def _box_mask(box: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    m = np.zeros(shape, dtype=bool)
+    x0, y0, x1, y1 = (round(float(v)) for v in box)
+    m[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = True
+    return m

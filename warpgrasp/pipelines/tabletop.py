@@ -1,0 +1,233 @@
+"""The embedded default segmenter, no weights: find the support plane, keep what stands on it,
+split it into objects (DBSCAN in 3-D, checked against image connectivity)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ..frames import RGBDFrame
+from .clouds import backproject, dbscan_labels, flying_pixels, voxel_downsample
+
+
+@dataclass(frozen=True)
+class TabletopConfig:
+    max_depth_m: float = 2.5
+    plane_voxel_m: float = 0.01
+    plane_threshold_m: float = 0.008
+    plane_candidates: int = 3  # planes tried, largest first; the table is the nearest large one
+    min_plane_fraction: float = 0.08
+    min_height_m: float = 0.006  # above the plane: an object, not table noise (near the camera)
+    # depth noise grows with the square of the distance (stereo): the height threshold too
+    noise_per_m2: float = 0.004
+    max_height_m: float = 0.45
+    table_cell_m: float = 0.02  # grid of the table's extent
+    support_margin_m: float = 0.03
+    voxel_m: float = 0.004
+    eps_m: float = 0.012
+    min_object_voxels: int = 25
+    max_base_height_m: float = 0.03  # an object's lowest points are this close to the table
+    min_top_height_m: float = 0.011  # and its top rises above the table's noise
+    low_object_m: float = 0.02  # objects lower than this must also differ in colour from the table
+    min_contrast: float = 25.0  # RGB distance between a low object and the table around it
+    split_min_fraction: float = 0.2  # an image-disconnected part this large becomes its own object
+    seed: int = 0
+
+
+@dataclass
+class SupportPlane:
+    """n·x + d = 0 with n pointing away from the table towards the camera side ("up")."""
+
+    normal: np.ndarray  # (3,)
+    offset: float  # d
+    inliers: int
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.offset
+
+
+@dataclass
+class TabletopSegmentation:
+    plane: SupportPlane | None
+    labels: np.ndarray  # (H, W) int32, -1 background, k >= 0 object k
+    masks: list[np.ndarray]  # per object (H, W) bool
+
+
+def _plane_frame(normal: np.ndarray) -> np.ndarray:
+    """Two unit vectors (2, 3) spanning the plane."""
+    a = np.eye(3)[np.argmin(np.abs(normal))]
+    e1 = np.cross(normal, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(normal, e1)])
+
+
+def find_support_plane(
+    points: np.ndarray, config: TabletopConfig
+) -> tuple[SupportPlane | None, np.ndarray]:
+    """RANSAC (open3d) for the table: of the few largest planes that face the camera, the nearest
+    one with a fair share of the points. Returns the plane and a per-point inlier mask."""
+    import open3d as o3d
+
+    centres, _ = voxel_downsample(points, config.plane_voxel_m)
+    remaining = np.arange(len(centres))
+    best: tuple[float, SupportPlane, np.ndarray] | None = None
+    o3d.utility.random.seed(config.seed)
+    for _ in range(config.plane_candidates):
+        if len(remaining) < max(50, config.min_plane_fraction * len(centres)):
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres[remaining]))
+        (a, b, c, d), inl_list = pcd.segment_plane(config.plane_threshold_m, 3, 500)
+        inl = np.asarray(inl_list)
+        n = np.array([a, b, c])
+        scale = np.linalg.norm(n)
+        n, d = n / scale, d / scale
+        if d < 0:  # orient so the camera (origin) is on the positive side
+            n, d = -n, -d
+        if len(inl) >= config.min_plane_fraction * len(centres):
+            members = remaining[inl]
+            facing = abs(n[2]) > 0.3 or abs(n[1]) > 0.5  # not a wall seen edge-on
+            dist = float(np.median(np.linalg.norm(centres[members], axis=1)))
+            score = len(inl) / max(dist, 0.2) ** 2  # big and near
+            if facing and (best is None or score > best[0]):
+                best = (score, SupportPlane(n, float(d), len(inl)), members)
+        remaining = np.delete(remaining, inl)
+    if best is None:
+        return None, np.zeros(len(points), dtype=bool)
+    plane = _refine_plane(best[1], centres, config.plane_threshold_m)
+    return plane, np.abs(plane.height(points)) <= config.plane_threshold_m
+
+
+def _refine_plane(
+    plane: SupportPlane, points: np.ndarray, threshold: float, rounds: int = 3
+) -> SupportPlane:
+    """Least-squares refit on the inliers (RANSAC's plane passes through 3 noisy points, so it
+    is tilted by up to a threshold across the table)."""
+    n, d = plane.normal, plane.offset
+    for _ in range(rounds):
+        inl = points[np.abs(points @ n + d) <= threshold]
+        if len(inl) < 3:
+            break
+        centre = inl.mean(0)
+        _, _, vt = np.linalg.svd(inl - centre, full_matrices=False)
+        n_new = vt[2] if vt[2] @ n > 0 else -vt[2]
+        n, d = n_new, float(-n_new @ centre)
+    return SupportPlane(n, d, int((np.abs(points @ n + d) <= threshold).sum()))
+
+
+def _table_region(
+    points_2d: np.ndarray, cell: float, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Occupancy grid of the table (holes where objects occlude it filled), dilated by margin."""
+    lo = points_2d.min(0) - margin - cell
+    idx = np.floor((points_2d - lo) / cell).astype(int)
+    shape = idx.max(0) + 2
+    grid = np.zeros(shape, dtype=bool)
+    grid[idx[:, 0], idx[:, 1]] = True
+    grid = ndimage.binary_closing(grid, iterations=2)
+    comp, n = ndimage.label(grid)
+    if n > 1:  # the table is the largest piece; coplanar bits elsewhere (a chair seat) are not
+        grid = comp == (np.argmax(np.bincount(comp.ravel())[1:]) + 1)
+    grid = ndimage.binary_fill_holes(grid)
+    grid = ndimage.binary_dilation(grid, iterations=max(1, round(margin / cell)))
+    return grid, lo
+
+
+def _masks_from_pixels(
+    flat_pix: np.ndarray, h: int, w: int, split_fraction: float
+) -> list[np.ndarray]:
+    """Full-size masks from an object's pixels: closed and hole-filled (in a crop, for speed),
+    and split where the image says the 3-D cluster is really several pieces."""
+    v, u = np.divmod(flat_pix, w)
+    pad = 3
+    v0, v1 = max(0, v.min() - pad), min(h, v.max() + pad + 1)
+    u0, u1 = max(0, u.min() - pad), min(w, u.max() + pad + 1)
+    crop = np.zeros((v1 - v0, u1 - u0), dtype=bool)
+    crop[v - v0, u - u0] = True
+    crop = ndimage.binary_fill_holes(ndimage.binary_closing(crop, iterations=2))
+    comp, n = ndimage.label(crop)
+    pieces = [crop]
+    if n > 1:
+        sizes = np.bincount(comp.ravel())[1:]
+        pieces = [comp == c for c in np.flatnonzero(sizes >= split_fraction * sizes.sum()) + 1]
+    out = []
+    for piece in pieces:
+        full = np.zeros((h, w), dtype=bool)
+        full[v0:v1, u0:u1] = piece
+        out.append(full)
+    return out
+
+
+def _contrast(color: np.ndarray, mask: np.ndarray, ring_px: int = 6) -> float:
+    """RGB distance between the median colour inside a mask and in a ring around it."""
+    ys, xs = np.nonzero(mask)
+    y0, y1 = max(0, ys.min() - ring_px - 1), min(mask.shape[0], ys.max() + ring_px + 2)
+    x0, x1 = max(0, xs.min() - ring_px - 1), min(mask.shape[1], xs.max() + ring_px + 2)
+    crop = mask[y0:y1, x0:x1]
+    ring = ndimage.binary_dilation(crop, iterations=ring_px) & ~ndimage.binary_dilation(crop, iterations=2)
+    c = color[y0:y1, x0:x1].astype(np.float64)
+    if not ring.any():
+        return float("inf")
+    return float(np.linalg.norm(np.median(c[crop], axis=0) - np.median(c[ring], axis=0)))
+
+
+def segment_tabletop(
+    frame: RGBDFrame, config: TabletopConfig = TabletopConfig()
+) -> TabletopSegmentation:
+    """Object masks of everything standing on the support plane."""
+    h, w = frame.depth.shape
+    depth = frame.depth_m
+    depth = np.where(depth <= config.max_depth_m, depth, 0.0)
+    pts, pix = backproject(depth, frame.camera)
+    labels = np.full(h * w, -1, dtype=np.int32)
+    plane, _ = find_support_plane(pts, config) if len(pts) else (None, None)
+    if plane is None:
+        return TabletopSegmentation(None, labels.reshape(h, w), [])
+    height = plane.height(pts)
+    basis = _plane_frame(plane.normal)
+    table = np.abs(height) <= config.plane_threshold_m
+    grid, lo = _table_region(pts[table] @ basis.T, config.table_cell_m, config.support_margin_m)
+    threshold = np.maximum(
+        config.min_height_m, config.min_height_m * 0.25 + 2.0 * config.noise_per_m2 * pts[:, 2] ** 2
+    )
+    above = (height > threshold) & (height < config.max_height_m)
+    above &= ~flying_pixels(depth, 0.03).ravel()[pix]
+    cand = np.flatnonzero(above)
+    cell = np.floor((pts[cand] @ basis.T - lo) / config.table_cell_m).astype(int)
+    inside = (cell >= 0).all(1) & (cell < grid.shape).all(1)
+    ok = np.zeros(len(cand), dtype=bool)
+    ok[inside] = grid[cell[inside, 0], cell[inside, 1]]
+    cand = cand[ok]
+    if len(cand) == 0:
+        return TabletopSegmentation(plane, labels.reshape(h, w), [])
+    centres, inverse = voxel_downsample(pts[cand], config.voxel_m)
+    vox_labels = dbscan_labels(centres, config.eps_m, 5)
+    point_labels = vox_labels[inverse]
+    masks: list[np.ndarray] = []
+    counts = (
+        np.bincount(vox_labels[vox_labels >= 0]) if (vox_labels >= 0).any() else np.zeros(0, int)
+    )
+    obj_height = height[cand]
+    for k in np.argsort(-counts):
+        if counts[k] < config.min_object_voxels:
+            continue
+        members = point_labels == k
+        hk = obj_height[members]
+        z = float(np.median(pts[cand[members], 2]))
+        # stands on the table (its bottom is near the plane) and rises above the table's noise,
+        # which grows with distance
+        min_top = max(config.min_top_height_m, 4.0 * config.noise_per_m2 * z * z)
+        if np.percentile(hk, 5) > config.max_base_height_m or np.percentile(hk, 95) < min_top:
+            continue
+        flat_pix = pix[cand[members]]
+        for mask in _masks_from_pixels(flat_pix, h, w, config.split_min_fraction):
+            # a low, flat patch that looks like the table around it is a depth artefact of the
+            # table (dark or shiny spots), not an object lying on it
+            if np.percentile(hk, 95) < config.low_object_m and _contrast(frame.color, mask) < config.min_contrast:
+                continue
+            masks.append(mask)
+    out = labels.reshape(h, w)
+    for i, m in enumerate(masks):
+        out[m & (out < 0)] = i
+    return TabletopSegmentation(plane, out, masks)

@@ -1,0 +1,177 @@
+"""Synthetic RGB-D tabletop scenes with ground truth (masks, poses, meshes), for tests and
+benchmarks: procedural objects standing on a table, seen by a D435-like pinhole camera.
+
+Rendering is a z-buffer over dense surface samples (splatting), fast enough on a CPU for
+640x480; the table is exact. Optional depth quantisation, noise that grows with distance, and
+missing readings at depth edges, as a stereo camera gives them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from .frames import CameraIntrinsics, RGBDFrame
+from .models.shape import procedural
+from .models.shape.rotations import axis_angle
+
+D435_640 = CameraIntrinsics(640, 480, 615.0, 615.0, 320.0, 240.0, 0.001)
+D435_1280 = CameraIntrinsics(1280, 720, 922.5, 922.5, 640.0, 360.0, 0.001)
+
+
+@dataclass
+class SceneObject:
+    category: str
+    mesh: trimesh.Trimesh  # in the world (table) frame, z up, standing on z = 0
+    pose: np.ndarray  # (4, 4) canonical -> world
+
+
+@dataclass
+class Scene:
+    frame: RGBDFrame
+    objects: list[SceneObject]
+    masks: np.ndarray  # (H, W) int32: -1 table/background, k = object k
+    camera_pose: np.ndarray  # (4, 4) camera -> world (OpenCV optical camera)
+
+
+def look_at(
+    eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])
+) -> np.ndarray:
+    """Camera -> world pose of an OpenCV camera (z forward, y down) at eye looking at target."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([x, y, z])
+    pose[:3, 3] = eye
+    return pose
+
+
+def place_objects(
+    categories: list[str],
+    rng: np.random.Generator,
+    seed_base: int = procedural.HELD_OUT_SEED_START,
+    spacing: float = 0.04,
+    area: float = 0.5,
+) -> list[SceneObject]:
+    """Objects standing upright at random yaws on the table, not touching (rejection sampling)."""
+    placed: list[SceneObject] = []
+    footprints: list[tuple[np.ndarray, float]] = []
+    for i, cat in enumerate(categories):
+        mesh = procedural.generate(cat, seed_base + int(rng.integers(0, 10_000)))
+        radius = float(np.linalg.norm(mesh.extents[:2]) / 2)
+        for _ in range(200):
+            xy = rng.uniform(-area / 2, area / 2, size=2)
+            if all(np.linalg.norm(xy - c) > radius + r + spacing for c, r in footprints):
+                break
+        else:
+            raise RuntimeError(f"could not place object {i} ({cat}) without overlap")
+        pose = np.eye(4)
+        pose[:3, :3] = axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
+        pose[:3, 3] = [xy[0], xy[1], -mesh.bounds[0, 2]]
+        world = mesh.copy()
+        world.apply_transform(pose)
+        placed.append(SceneObject(cat, world, pose))
+        footprints.append((xy, radius))
+    return placed
+
+
+def render(
+    objects: list[SceneObject],
+    camera: CameraIntrinsics,
+    camera_pose: np.ndarray,
+    rng: np.random.Generator,
+    noise: bool = True,
+    table_size: float = 1.2,
+) -> Scene:
+    """Render depth, color and ground-truth masks of objects on a table (z = 0)."""
+    h, w = camera.height, camera.width
+    world_to_cam = np.linalg.inv(camera_pose)
+    # table: intersect each pixel's ray with z = 0
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack(
+        [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1
+    )  # (H, W, 3)
+    rays_w = rays @ camera_pose[:3, :3].T
+    origin = camera_pose[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -origin[2] / rays_w[..., 2]
+    hit = origin + rays_w * t[..., None]
+    on_table = (
+        (t > 0) & (np.abs(hit[..., 0]) < table_size / 2) & (np.abs(hit[..., 1]) < table_size / 2)
+    )
+    depth = np.where(on_table, t, np.inf)  # z in the camera frame equals t (rays have z = 1)
+    labels = np.full((h, w), -1, dtype=np.int32)
+    colors = np.zeros((h, w, 3))
+    wood = 0.55 + 0.05 * np.sin(hit[..., 0] * 60.0)[..., None]
+    colors[:] = np.array([0.8, 0.62, 0.45]) * np.where(on_table[..., None], wood, 0.3)
+    palette = rng.uniform(0.15, 0.95, size=(len(objects), 3))
+    for k, obj in enumerate(objects):
+        area = obj.mesh.area
+        n = int(min(800_000, max(40_000, area / (0.0005**2))))
+        pts, face_idx = trimesh.sample.sample_surface(obj.mesh, n, seed=int(rng.integers(2**31)))
+        shade = 0.55 + 0.45 * np.abs(obj.mesh.face_normals[face_idx] @ np.array([0.3, -0.4, 0.87]))
+        cam = pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+        z = cam[:, 2]
+        ok = z > 0.05
+        px = np.floor(cam[ok, 0] / z[ok] * camera.fx + camera.cx).astype(int)
+        py = np.floor(cam[ok, 1] / z[ok] * camera.fy + camera.cy).astype(int)
+        inside = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+        flat = py[inside] * w + px[inside]
+        zz = z[ok][inside]
+        order = np.argsort(-zz)  # far first, near overwrite
+        flat, zz = flat[order], zz[order]
+        cur = depth.ravel()
+        closer = zz < cur[flat]
+        flat, zz = flat[closer], zz[closer]
+        cur[flat] = zz
+        labels.ravel()[flat] = k
+        colors.reshape(-1, 3)[flat] = palette[k] * shade[ok][inside][order][closer][:, None]
+    # drop object pixels that a later (nearer) object or the table covered
+    depth = depth.reshape(h, w)
+    valid = np.isfinite(depth)
+    if noise:
+        sigma = 0.0008 + 0.0015 * np.where(valid, depth, 0) ** 2
+        depth = depth + rng.normal(size=depth.shape) * sigma
+        gy, gx = np.gradient(np.where(valid, depth, 0.0))
+        edge = np.hypot(gx, gy) > 0.02
+        valid &= ~(edge & (rng.random(edge.shape) < 0.7))
+    depth_units = (
+        np.where(valid, np.round(depth / camera.depth_scale), 0).clip(0, 65535).astype(np.uint16)
+    )
+    labels[~valid] = -1
+    color = (np.clip(colors, 0, 1) * 255).astype(np.uint8)
+    cam = CameraIntrinsics(
+        camera.width,
+        camera.height,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        camera.depth_scale,
+        extrinsics=camera_pose,
+    )
+    return Scene(
+        RGBDFrame(color, depth_units, cam, frame_id="synthetic"), objects, labels, camera_pose
+    )
+
+
+def tabletop_scene(
+    categories: list[str],
+    seed: int = 0,
+    camera: CameraIntrinsics = D435_640,
+    distance: float = 0.75,
+    elevation_deg: float = 55.0,
+    noise: bool = True,
+) -> Scene:
+    """A ready-made scene: the objects on a table, a camera ``distance`` away looking down."""
+    rng = np.random.default_rng(seed)
+    objects = place_objects(categories, rng)
+    az = rng.uniform(0, 2 * np.pi)
+    el = np.radians(elevation_deg)
+    eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return render(objects, camera, look_at(eye, np.array([0.0, 0.0, 0.03])), rng, noise=noise)
