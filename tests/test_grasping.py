@@ -1,0 +1,168 @@
+"""Grasps: Kabsch, demonstration files, transfer to new instances, collision rejection, and the
+model-free fallback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from warpgrasp.models.grasping.collision import below_plane, colliding_points
+from warpgrasp.models.grasping.demonstration import (
+    Demonstration,
+    DemonstrationError,
+    held_points,
+    transfer,
+)
+from warpgrasp.models.grasping.gripper import FRANKA_HAND, ROBOTIQ_2F85, Gripper, points_in_box
+from warpgrasp.models.grasping.kabsch import kabsch
+from warpgrasp.models.shape import procedural
+from warpgrasp.models.shape.inference import fit_shape
+from warpgrasp.models.shape.learning import sample_surface
+from warpgrasp.models.shape.rotations import random_rotations
+from warpgrasp.models.zoo import load_model
+from warpgrasp.models.zoo.demos import build_bundled, load_bundled
+from warpgrasp.pipelines.clouds import ObjectCloud
+from warpgrasp.pipelines.grasp import GraspStage, geometric_grasps
+from warpgrasp.pipelines.shape import ShapedObject
+
+
+def test_kabsch_recovers_a_known_transform() -> None:
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(50, 3))
+    t = np.eye(4)
+    t[:3, :3] = random_rotations(1, rng)[0]
+    t[:3, 3] = [0.3, -0.2, 1.0]
+    moved = pts @ t[:3, :3].T + t[:3, 3]
+    np.testing.assert_allclose(kabsch(pts, moved), t, atol=1e-9)
+    with pytest.raises(ValueError, match="kabsch needs"):
+        kabsch(pts[:2], moved[:2])
+
+
+def test_gripper_json_round_trip_and_errors() -> None:
+    g = Gripper.from_json(ROBOTIQ_2F85.to_json())
+    assert g == ROBOTIQ_2F85
+    with pytest.raises(ValueError, match="unknown keys"):
+        Gripper.from_json({**FRANKA_HAND.to_json(), "colour": "red"})
+    with pytest.raises(ValueError, match="stroke_m"):
+        Gripper.from_json({**FRANKA_HAND.to_json(), "stroke_m": 5})
+    boxes = ROBOTIQ_2F85.boxes(0.05)
+    assert boxes["finger_left"].centre[0] < -0.025 < 0.025 < boxes["finger_right"].centre[0]
+    assert (
+        boxes["palm"].centre[2] < boxes["finger_left"].centre[2]
+    )  # the palm is behind the fingers
+
+
+def test_demonstration_files_round_trip_and_bad_ones(tmp_path: Path) -> None:
+    demo = build_bundled(load_model("mug"))[0]
+    path = demo.save(tmp_path / "d.npz")
+    back = Demonstration.load(path)
+    np.testing.assert_array_equal(back.canonical_indices, demo.canonical_indices)
+    np.testing.assert_allclose(back.points_gripper, demo.points_gripper)
+    assert back.name == demo.name and back.gripper == "robotiq_2f85"
+    with pytest.raises(DemonstrationError, match="not found"):
+        Demonstration.load(tmp_path / "none.npz")
+    (tmp_path / "bad.npz").write_bytes(b"junk")
+    with pytest.raises(DemonstrationError, match="not a readable"):
+        Demonstration.load(tmp_path / "bad.npz")
+    np.savez(tmp_path / "short.npz", grasp_in_object=np.eye(4))
+    with pytest.raises(DemonstrationError, match="missing"):
+        Demonstration.load(tmp_path / "short.npz")
+
+
+def test_every_bundled_category_has_demonstrations() -> None:
+    for cat in ("mug", "cup", "bowl", "bottle", "box", "plate", "can"):
+        demos = load_bundled(cat)
+        assert demos, cat
+        if cat in ("cup", "bowl", "bottle", "can", "plate"):
+            assert len(demos) >= 4  # rotated copies about the axis
+
+
+@pytest.mark.parametrize("category", ["mug", "bottle", "cup"])
+def test_transfer_to_held_out_instances_lands_on_the_surface(category: str) -> None:
+    model = load_model(category)
+    demos = load_bundled(category)
+    rng = np.random.default_rng(1)
+    dists = []
+    for k in range(2):
+        mesh = procedural.generate(category, procedural.HELD_OUT_SEED_START + 20 + k)
+        full = sample_surface(mesh, 3000, seed=k)
+        fit = fit_shape(model, full, up=np.array([0.0, 0.0, 1.0]), mode="upright", seed=k)
+        for demo in demos[:3]:
+            g = transfer(demo, fit.completed, ROBOTIQ_2F85)
+            if g is None:
+                continue
+            assert g.width_m <= ROBOTIQ_2F85.stroke_m
+            # the held points, carried over, lie on the new object's real surface
+            held = demo.points_gripper @ g.pose[:3, :3].T + g.pose[:3, 3]
+            d = trimesh.proximity.closest_point(mesh, held)[1]
+            dists.append(np.median(d))
+            # and the fingers straddle the real object: surface points between the pads
+            between = points_in_box(full, g.pose, ROBOTIQ_2F85.closing_region(g.width_m)).sum()
+            assert between > 10
+            # with open fingers clear of it
+            assert colliding_points(g.pose, ROBOTIQ_2F85, g.width_m, full) <= 3
+    del rng
+    assert dists and np.median(dists) < 0.003
+
+
+def _table_scene_object(category: str, shift=(0.0, 0.0)):
+    mesh = procedural.generate(category, procedural.HELD_OUT_SEED_START + 3)
+    mesh.apply_translation([shift[0], shift[1], -mesh.bounds[0, 2]])
+    pts = sample_surface(mesh, 3000, seed=0)
+    return mesh, pts
+
+
+def test_grasp_through_the_table_or_a_neighbour_is_rejected() -> None:
+    up, offset = np.array([0.0, 0.0, 1.0]), 0.0
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # approach straight down
+    pose[2, 3] = 0.01  # TCP 1 cm above the table: the fingertips go through it
+    assert below_plane(pose, ROBOTIQ_2F85, 0.05, up, offset)
+    pose[2, 3] = 0.08
+    assert not below_plane(pose, ROBOTIQ_2F85, 0.05, up, offset)
+    # a box standing right where the left finger goes
+    _, neighbour = _table_scene_object("box", shift=(-0.045, 0.0))
+    assert colliding_points(pose, ROBOTIQ_2F85, 0.05, neighbour) > 3
+
+
+def test_stage_filters_collisions_and_ranks() -> None:
+    model = load_model("cup")
+    _, pts = _table_scene_object("cup")
+    fit = fit_shape(model, pts, up=np.array([0.0, 0.0, 1.0]), mode="upright")
+    obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "cup", fit)
+    stage = GraspStage({"cup": load_bundled("cup")})
+    free = stage.grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
+    assert free and all(free[i].score >= free[i + 1].score for i in range(len(free) - 1))
+    # a wall of points right beside the cup on +x blocks the grasps that reach into it
+    wall = np.stack(
+        np.meshgrid(
+            np.linspace(0.05, 0.07, 5), np.linspace(-0.1, 0.1, 40), np.linspace(0, 0.2, 40)
+        ),
+        -1,
+    ).reshape(-1, 3)
+    blocked = stage.grasps(obj, wall, np.array([0.0, 0.0, 1.0]), 0.0)
+    assert len(blocked) < len(free)
+    for g in blocked:
+        assert colliding_points(g.pose, ROBOTIQ_2F85, g.width_m, wall) <= 3
+    assert {"straddle", "fit", "clearance"} <= set(free[0].parts)
+
+
+def test_fallback_gives_antipodal_grasps_on_a_box_cloud() -> None:
+    box = trimesh.creation.box(extents=[0.12, 0.05, 0.08])
+    box.apply_translation([0.0, 0.0, 0.04])
+    pts = sample_surface(box, 2000, seed=0)
+    grasps = geometric_grasps(pts, np.array([0.0, 0.0, 1.0]), ROBOTIQ_2F85)
+    assert grasps and all(g.source == "geometric" for g in grasps)
+    top = grasps[0]
+    closing = top.pose[:3, 0]
+    assert abs(closing[1]) > 0.99  # across the 5 cm side
+    assert 0.05 <= top.width_m <= 0.07
+    assert top.pose[:3, 2] @ np.array([0.0, 0.0, 1.0]) < -0.99  # from above
+    # antipodal: the pads face surface points on both sides
+    local = (pts - top.pose[:3, 3]) @ top.pose[:3, :3]
+    near = (np.abs(local[:, 1]) < 0.01) & (np.abs(local[:, 2]) < 0.015)
+    assert local[near, 0].min() < -0.02 and local[near, 0].max() > 0.02
+    assert len(held_points(pts, top.pose, ROBOTIQ_2F85)) > 20

@@ -1,0 +1,260 @@
+"""POST /predict on a real server (uvicorn on 127.0.0.1) through the real SDK: a round trip,
+every bad-input class, auth, overload, and fuzzing of the multipart fields."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import httpx
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from warpgrasp.clients import AsyncClient, Client, WarpgraspError
+from warpgrasp.frames import encode_png
+from warpgrasp.results import MaskRLE
+from warpgrasp.synthetic import tabletop_scene
+
+from .live_server import live_server
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return tabletop_scene(["mug", "box", "bowl"], seed=11, distance=0.8)
+
+
+@pytest.fixture(scope="module")
+def server():
+    with live_server({"WARPGRASP_MAX_UPLOAD_MB": "4", "WARPGRASP_QUEUE_SIZE": "1"}) as url:
+        yield url
+
+
+def form(scene, **override):
+    f = scene.frame
+    files = {
+        "color": ("c.png", encode_png(f.color), "image/png"),
+        "depth": ("d.png", encode_png(f.depth), "image/png"),
+    }
+    data = {"camera": json.dumps(f.camera.to_json())}
+    for k, v in override.items():
+        (files if k in ("color", "depth") else data)[k] = v
+    return {"files": files, "data": data}
+
+
+def test_round_trip_through_the_sdk(server, scene) -> None:
+    with Client(server) as client:
+        res = client.predict(scene.frame, include_mask=True)
+    assert res.frame_id and res.timings_ms["total_ms"] > 0
+    assert len(res.objects) == 3
+    labels = sorted(o.label for o in res.objects)
+    assert labels == ["bowl", "box", "mug"], labels
+    for obj in res.objects:
+        m = obj.pose.as_array()
+        np.testing.assert_allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-6)
+        assert obj.pose_world is not None  # the synthetic camera carries extrinsics
+        mesh = obj.mesh_trimesh()
+        assert len(mesh.vertices) > 100 and len(mesh.faces) > 100
+        assert obj.mask is not None and obj.mask.decode().sum() > 200
+    # the world pose puts each object on the table (z of its origin above 0, below 30 cm)
+    for obj in res.objects:
+        z = obj.pose_world.position[2]
+        assert 0.0 < z < 0.3
+
+
+def test_glb_meshes_and_no_meshes(server, scene) -> None:
+    with Client(server) as client:
+        glb = client.predict(scene.frame, mesh_format="glb", max_objects=1)
+        none = client.predict(scene.frame, include_mesh=False, max_objects=1)
+    assert glb.objects[0].mesh is not None and glb.objects[0].mesh.glb_base64
+    assert len(glb.objects[0].mesh_trimesh().vertices) > 100
+    assert none.objects[0].mesh is None
+
+
+def test_async_client(server, scene) -> None:
+    import asyncio
+
+    async def go():
+        async with AsyncClient(server) as client:
+            return await client.predict(
+                scene.frame.color, scene.frame.depth, scene.frame.camera, max_objects=1
+            )
+
+    assert len(asyncio.run(go()).objects) == 1
+
+
+def _png_bytes(arr) -> bytes:
+    return encode_png(arr)
+
+
+BAD = [
+    (
+        "8-bit depth",
+        lambda s: {
+            "depth": ("d.png", _png_bytes((s.frame.depth // 256).astype(np.uint8)), "image/png")
+        },
+        "depth",
+    ),
+    (
+        "truncated color",
+        lambda s: {"color": ("c.png", encode_png(s.frame.color)[:500], "image/png")},
+        "color",
+    ),
+    ("empty color", lambda s: {"color": ("c.png", b"", "image/png")}, "color"),
+    (
+        "mismatched sizes",
+        lambda s: {"depth": ("d.png", _png_bytes(s.frame.depth[:100]), "image/png")},
+        "depth",
+    ),
+    ("bad camera JSON", lambda s: {"camera": "{not json"}, "camera"),
+    (
+        "absurd intrinsics",
+        lambda s: {"camera": json.dumps({**s.frame.camera.to_json(), "fx": -3})},
+        "camera",
+    ),
+    (
+        "camera size mismatch",
+        lambda s: {"camera": json.dumps({**s.frame.camera.to_json(), "width": 320})},
+        "camera",
+    ),
+    ("bad options JSON", lambda s: {"options": "{"}, "options"),
+    ("unknown option", lambda s: {"options": json.dumps({"max_object": 2})}, "options"),
+    ("wrong option type", lambda s: {"options": json.dumps({"max_objects": "many"})}, "options"),
+]
+
+
+@pytest.mark.parametrize(("name", "change", "field"), BAD, ids=[b[0] for b in BAD])
+def test_bad_input_gets_a_named_4xx_and_the_server_keeps_serving(
+    server, scene, name, change, field
+) -> None:
+    r = httpx.post(f"{server}/predict", **form(scene, **change(scene)), timeout=60)
+    assert r.status_code == 422, (name, r.status_code, r.text)
+    body = r.json()
+    assert body["field"] == field and body["detail"].startswith(field)
+    assert httpx.get(f"{server}/healthz").status_code == 200
+
+
+def test_missing_field_and_too_large(server, scene) -> None:
+    f = form(scene)
+    del f["files"]["depth"]
+    r = httpx.post(f"{server}/predict", **f, timeout=30)
+    assert r.status_code == 422 and r.json()["field"] == "depth"
+    big = np.random.default_rng(0).integers(
+        0, 255, (1500, 1500, 3), dtype=np.uint8
+    )  # ~6.7 MB PNG > 4 MB
+    r = httpx.post(
+        f"{server}/predict",
+        **form(scene, color=("c.png", encode_png(big), "image/png")),
+        timeout=30,
+    )
+    assert r.status_code == 413 and "limit" in r.json()["detail"]
+
+
+def test_sdk_raises_with_status_and_field(server, scene) -> None:
+    with Client(server) as client, pytest.raises(WarpgraspError) as info:
+        client.predict(scene.frame.color, scene.frame.depth[:, :100], scene.frame.camera)
+    assert info.value.status == 422 and info.value.field == "depth"
+    assert info.value.request_id
+
+
+def test_sdk_reports_an_unreachable_server_after_bounded_retries() -> None:
+    from .live_server import free_port
+
+    with (
+        Client(f"http://127.0.0.1:{free_port()}", max_retries=2, backoff_s=0.01) as client,
+        pytest.raises(WarpgraspError, match="cannot reach"),
+    ):
+        client.models()
+
+
+def test_request_id_is_returned_and_metrics_count(server) -> None:
+    r = httpx.get(f"{server}/v1/models", headers={"X-Request-ID": "abc123"})
+    assert r.headers["x-request-id"] == "abc123"
+    text = httpx.get(f"{server}/metrics").text
+    assert 'warpgrasp_requests_total{code="200",route="/v1/models"}' in text
+    assert "warpgrasp_stage_seconds_bucket" in text and "warpgrasp_in_flight" in text
+
+
+def test_auth_on() -> None:
+    with live_server({"WARPGRASP_API_KEY": "s3cret"}) as url:
+        assert httpx.get(f"{url}/healthz").status_code == 200
+        assert httpx.get(f"{url}/v1/models").status_code == 401
+        assert (
+            httpx.get(f"{url}/v1/models", headers={"Authorization": "Bearer wrong"}).status_code
+            == 401
+        )
+        assert (
+            httpx.get(f"{url}/v1/models", headers={"Authorization": "Bearer s3cret"}).status_code
+            == 200
+        )
+        with Client(url, api_key="s3cret") as c:
+            assert "shape_models" in c.models()
+        with Client(url, api_key="nope") as c, pytest.raises(WarpgraspError) as info:
+            c.models()
+        assert info.value.status == 401
+
+
+def test_503_when_saturated_then_recovery(scene) -> None:
+    with live_server({"WARPGRASP_WORKERS": "1", "WARPGRASP_QUEUE_SIZE": "0"}) as url:
+        payload = form(scene)
+        codes: list[int] = []
+
+        def hit() -> None:
+            codes.append(httpx.post(f"{url}/predict", **payload, timeout=120).status_code)
+
+        threads = [threading.Thread(target=hit) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert codes.count(200) >= 1 and 503 in codes and set(codes) <= {200, 503}
+        r = httpx.post(f"{url}/predict", **payload, timeout=120)
+        assert r.status_code == 200  # recovered
+        # the SDK retries a 503 (honouring Retry-After) and gets through
+        with Client(url, max_retries=6) as client:
+            results = []
+            ts = [
+                threading.Thread(
+                    target=lambda: results.append(client.predict(scene.frame, max_objects=1))
+                )
+                for _ in range(2)
+            ]
+            for t in ts:
+                t.start()
+            for t in ts:
+                t.join()
+            assert len(results) == 2
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    color=st.binary(max_size=200),
+    depth=st.binary(max_size=200),
+    camera=st.text(max_size=80),
+    options=st.one_of(st.none(), st.text(max_size=40)),
+)
+def test_fuzzed_multipart_never_gets_a_500(server, color, depth, camera, options) -> None:
+    data = {"camera": camera}
+    if options is not None:
+        data["options"] = options
+    r = httpx.post(
+        f"{server}/predict",
+        files={"color": ("c", color), "depth": ("d", depth)},
+        data=data,
+        timeout=30,
+    )
+    assert 400 <= r.status_code < 500, r.text
+
+
+def test_rle_round_trip() -> None:
+    m = np.zeros((5, 7), dtype=bool)
+    m[1:3, 2:6] = True
+    m[0, 0] = True
+    assert np.array_equal(MaskRLE.encode(m).decode(), m)
+    rle = MaskRLE.encode(m)
+    assert (
+        rle.counts[0] == 0 and sum(rle.counts) == 35
+    )  # starts with a (zero-length) background run

@@ -1,0 +1,279 @@
+"""The ``warpgrasp`` command (ARCHITECTURE.md "Command line")."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+class CLIError(Exception):
+    """A user error: printed as ``warpgrasp: error: ...`` with exit code 2, no traceback."""
+
+
+def _parse_vector(text: str, name: str) -> np.ndarray:
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise CLIError(f"{name} must be three comma-separated numbers, got {text!r}") from None
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) == 0:
+        raise CLIError(f"{name} must be a non-zero 3-vector like 0,0,1, got {text!r}")
+    return v
+
+
+def load_cloud(path: Path) -> np.ndarray:
+    """An (N, 3) cloud in metres from ``.npy``, or the first array of an ``.npz``."""
+    if not path.is_file():
+        raise CLIError(f"cloud file not found: {path}")
+    try:
+        data = np.load(path, allow_pickle=False)
+        if isinstance(data, np.lib.npyio.NpzFile):
+            with data:
+                if not data.files:
+                    raise CLIError(f"{path}: the .npz holds no arrays")
+                data = data[data.files[0]]
+    except (ValueError, OSError, EOFError) as exc:
+        raise CLIError(f"{path}: not a readable .npy/.npz cloud ({exc})") from exc
+    arr = np.asarray(data)
+    if arr.ndim != 2 or arr.shape[1] != 3 or not np.issubdtype(arr.dtype, np.number):
+        raise CLIError(
+            f"{path}: expected an (N, 3) numeric array in metres, got shape {arr.shape} {arr.dtype}"
+        )
+    return arr.astype(np.float64)
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from .models.shape.inference import FitConfig, Mode, ShapeFitter
+    from .models.shape.model import ShapeModelError
+    from .models.zoo import load_model
+    from .pipelines.shape import object_result
+
+    cloud = load_cloud(Path(args.cloud))
+    try:
+        model = load_model(args.cls)
+    except ShapeModelError as exc:
+        raise CLIError(str(exc)) from None
+    up = _parse_vector(args.up, "--up") if args.up else None
+    mode: Mode = args.mode or ("upright" if up is not None else "so3")
+    if mode == "upright" and up is None:
+        raise CLIError(
+            "--mode upright needs --up X,Y,Z (the support-plane normal in the cloud's frame)"
+        )
+    try:
+        fit = ShapeFitter(model, FitConfig(mode=mode, seed=args.seed)).fit(cloud, up)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    result = object_result(fit, label=model.category, num_points=len(cloud))
+    text = result.model_dump_json(indent=None if args.compact else 1)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+def cmd_learn(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .models.shape.learning import LearnConfig, learn_shape_model, load_meshes
+
+    try:
+        meshes, paths = load_meshes(args.mesh_dir, centre=args.centre)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CLIError(str(exc)) from None
+    if args.up.lower() not in ("z", "0,0,1"):
+        from .models.shape.rotations import align_vectors
+
+        up = {"x": "1,0,0", "y": "0,1,0"}.get(args.up.lower(), args.up)
+        rot = np.eye(4)
+        rot[:3, :3] = align_vectors(_parse_vector(up, "--up"), np.array([0.0, 0.0, 1.0]))
+        for m in meshes:
+            m.apply_transform(rot)  # store every model z up
+    config = LearnConfig(
+        num_components=args.components,
+        alpha=args.alpha,
+        beta=args.beta,
+        canonical=args.canonical,
+        seed=args.seed,
+    )
+    bars: dict[str, tqdm] = {}
+
+    def progress(done: int, total: int, stage: str) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(total=total, desc=stage, unit="run", file=sys.stderr)
+        bar.update(done - bar.n)
+
+    try:
+        model = learn_shape_model(meshes, args.cls, config, paths, progress=progress)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    finally:
+        for bar in bars.values():
+            bar.close()
+    out = model.save(args.out)
+    print(
+        f"wrote {out}: {model.num_points} points ({model.num_vertices} vertices), "
+        f"{model.num_components} components, canonical #{model.metadata['canonical_index']} "
+        f"({paths[model.metadata['canonical_index']].name}), {model.metadata['learn_seconds']} s"
+    )
+    return 0
+
+
+def cmd_models(args: argparse.Namespace) -> int:
+    from .models.zoo import ZOO_DIR, available, load_model
+
+    rows = []
+    for name in available():
+        m = load_model(name)
+        ext = m.canonical_points.max(0) - m.canonical_points.min(0)
+        rows.append(
+            {
+                "name": name,
+                "points": m.num_points,
+                "vertices": m.num_vertices,
+                "components": m.num_components,
+                "canonical_extent_m": [round(float(e), 3) for e in ext],
+                "path": str(ZOO_DIR / f"{name}.npz"),
+            }
+        )
+    if args.json:
+        print(json.dumps({"shape_models": rows}, indent=1))
+    else:
+        print("Category shape models:")
+        for r in rows:
+            print(
+                f"  {r['name']:<8} {r['points']:>6} points, {r['vertices']:>5} vertices, "
+                f"{r['components']} components, extent {r['canonical_extent_m']} m"
+            )
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from .frames import FrameError, RGBDFrame
+    from .models.zoo import available, load_model
+    from .pipelines.factory import build_pipeline
+    from .results import PredictOptions
+    from .settings import Settings, SettingsError
+
+    try:
+        frame = RGBDFrame.load(args.frame_dir)
+        settings = Settings.from_env()
+    except (FrameError, SettingsError) as exc:
+        raise CLIError(str(exc)) from None
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None
+    pipeline = build_pipeline(
+        settings, {n: load_model(n) for n in available()}, settings.resolved_device()
+    )
+    result = pipeline.predict(
+        frame,
+        PredictOptions(classes=classes, max_objects=args.max_objects, include_mask=args.masks),
+    )
+    text = result.model_dump_json(indent=1)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+        labels = ", ".join(f"{o.label} ({len(o.grasps)} grasps)" for o in result.objects)
+        print(
+            f"{len(result.objects)} objects in {result.timings_ms['total_ms'] / 1000:.1f} s: {labels}"
+        )
+    else:
+        print(text)
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from .service.app import create_app
+    from .service.settings import Settings, SettingsError
+
+    try:
+        settings = Settings.from_env()
+    except SettingsError as exc:
+        raise CLIError(str(exc)) from None
+    uvicorn.run(
+        create_app(settings),
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=30,
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="warpgrasp", description="Grasp perception by shape and interaction warping."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="run the HTTP service on the embedded default")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--log-level", default="info")
+    s.set_defaults(func=cmd_serve)
+
+    pr = sub.add_parser(
+        "predict", help="objects, meshes, poses and grasps in one saved frame (no server)"
+    )
+    pr.add_argument("frame_dir")
+    pr.add_argument("--json", help="write the result here (else print it)")
+    pr.add_argument("--classes", help="comma-separated names to look for, e.g. mug,bowl")
+    pr.add_argument("--max-objects", type=int, default=None)
+    pr.add_argument("--masks", action="store_true", help="include COCO RLE masks")
+    pr.set_defaults(func=cmd_predict)
+
+    f = sub.add_parser(
+        "fit", help="fit a category model to one segmented cloud (N x 3 .npy, metres)"
+    )
+    f.add_argument("cloud")
+    f.add_argument("--class", dest="cls", required=True, help="bundled category or model .npz path")
+    f.add_argument("--up", help="support-plane normal in the cloud's frame, e.g. 0,0,1")
+    f.add_argument(
+        "--mode",
+        choices=["upright", "so3", "hemisphere"],
+        help="rotation search (default: upright when --up is given, else so3)",
+    )
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--json", help="write the object JSON here instead of stdout")
+    f.add_argument("--compact", action="store_true", help="one-line JSON")
+    f.set_defaults(func=cmd_fit)
+
+    le = sub.add_parser(
+        "learn", help="learn a category shape model from a folder of aligned meshes"
+    )
+    le.add_argument("mesh_dir")
+    le.add_argument("--class", dest="cls", required=True)
+    le.add_argument("--out", required=True)
+    le.add_argument("--components", type=int, default=8)
+    le.add_argument("--alpha", type=float, default=0.01)
+    le.add_argument(
+        "--beta", type=float, default=None, help="CPD kernel width in metres (default: auto)"
+    )
+    le.add_argument("--canonical", default="approx", help="exhaustive | approx | an index")
+    le.add_argument("--up", default="z", help="the meshes' up axis: x, y, z or X,Y,Z")
+    le.add_argument("--centre", choices=["bbox", "none"], default="bbox")
+    le.add_argument("--seed", type=int, default=0)
+    le.set_defaults(func=cmd_learn)
+
+    m = sub.add_parser("models", help="list the category models available")
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(func=cmd_models)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as exc:
+        print(f"warpgrasp: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,277 @@
+"""Sync and async clients sharing one implementation of encoding, retries and errors (the
+request is built and the response read by the same code; only the transport call differs)."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import random
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from ..frames import CameraIntrinsics, RGBDFrame, encode_png
+from ..results import PredictOptions, PredictResult
+
+ImageLike = Any  # numpy array, PIL image, path, or encoded bytes
+
+
+class WarpgraspError(Exception):
+    """The server refused or failed a request. ``status`` is the HTTP code (None: no answer),
+    ``detail`` the server's message, ``field`` the input it names (when it names one)."""
+
+    def __init__(
+        self,
+        status: int | None,
+        detail: str,
+        field: str | None = None,
+        request_id: str | None = None,
+    ):
+        super().__init__(f"{status or 'no response'}: {detail}")
+        self.status = status
+        self.detail = detail
+        self.field = field
+        self.request_id = request_id
+
+
+def _image_bytes(value: ImageLike, name: str, depth: bool) -> tuple[bytes, str]:
+    if isinstance(value, (str, Path)):
+        data = Path(value).read_bytes()
+        return data, "image/jpeg" if str(value).lower().endswith((".jpg", ".jpeg")) else "image/png"
+    if isinstance(value, (bytes, bytearray)):
+        return bytes(value), "image/png"
+    if isinstance(value, np.ndarray):
+        if depth and value.dtype != np.uint16:
+            raise TypeError(f"{name}: a depth array must be uint16 raw units, got {value.dtype}")
+        if not depth and value.dtype != np.uint8:
+            raise TypeError(f"{name}: a color array must be uint8 RGB, got {value.dtype}")
+        return encode_png(value), "image/png"
+    try:
+        from PIL import Image
+
+        if isinstance(value, Image.Image):
+            buf = io.BytesIO()
+            value.save(buf, format="PNG")
+            return buf.getvalue(), "image/png"
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(
+        f"{name}: expected a numpy array, PIL image, path or bytes, got {type(value).__name__}"
+    )
+
+
+def _camera_text(camera: CameraIntrinsics | Mapping[str, Any] | str | Path) -> str:
+    if isinstance(camera, CameraIntrinsics):
+        return json.dumps(camera.to_json())
+    if isinstance(camera, Mapping):
+        return json.dumps(dict(camera))
+    path = Path(camera)
+    if path.is_file():
+        return path.read_text()
+    return str(camera)
+
+
+class _Core:
+    """Everything but the transport: request encoding, retry policy, response decoding."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None,
+        timeout: float,
+        max_retries: int,
+        backoff_s: float,
+        max_backoff_s: float,
+    ):
+        self.base_url = base_url.rstrip("/")
+        self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.timeout = timeout
+        self.max_retries = max_retries
+        self.backoff_s = backoff_s
+        self.max_backoff_s = max_backoff_s
+
+    def predict_request(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None,
+        camera: Any,
+        options: dict[str, Any],
+    ) -> dict[str, Any]:
+        if isinstance(color, RGBDFrame):
+            frame = color
+            color, depth, camera = frame.color, frame.depth, frame.camera
+        if depth is None or camera is None:
+            raise TypeError("predict needs color, depth and camera (or one RGBDFrame)")
+        opts = PredictOptions(**options)  # validate here: a typo fails before the upload
+        cb, ct = _image_bytes(color, "color", depth=False)
+        db, _ = _image_bytes(depth, "depth", depth=True)
+        return {
+            "files": {"color": ("color.png", cb, ct), "depth": ("depth.png", db, "image/png")},
+            "data": {
+                "camera": _camera_text(camera),
+                "options": opts.model_dump_json(exclude_defaults=True),
+            },
+        }
+
+    def delay(self, attempt: int, response: httpx.Response | None) -> float | None:
+        """Seconds to wait before retry number ``attempt`` (0-based), or None: do not retry."""
+        if attempt >= self.max_retries:
+            return None
+        if response is not None:
+            if response.status_code != 503:
+                return None
+            after = response.headers.get("retry-after", "")
+            if after.replace(".", "", 1).isdigit():
+                return min(float(after), self.max_backoff_s)
+        return min(self.backoff_s * (2**attempt) * (1 + 0.25 * random.random()), self.max_backoff_s)
+
+    @staticmethod
+    def decode(response: httpx.Response) -> dict[str, Any]:
+        rid = response.headers.get("x-request-id")
+        if response.status_code >= 400:
+            try:
+                body = response.json()
+                detail, field = str(body.get("detail")), body.get("field")
+            except (ValueError, AttributeError):
+                detail, field = response.text[:500] or response.reason_phrase, None
+            raise WarpgraspError(response.status_code, detail, field, rid)
+        return response.json()
+
+
+class Client:
+    """Synchronous client. ``with Client("http://127.0.0.1:8000") as c: c.predict(frame)``."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        api_key: str | None = None,
+        timeout: float = 120.0,
+        max_retries: int = 3,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 10.0,
+        transport: httpx.BaseTransport | None = None,
+    ):
+        self._core = _Core(base_url, api_key, timeout, max_retries, backoff_s, max_backoff_s)
+        self._http = httpx.Client(
+            base_url=self._core.base_url,
+            headers=self._core.headers,
+            timeout=timeout,
+            transport=transport,
+        )
+
+    def _send(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
+        attempt = 0
+        while True:
+            response: httpx.Response | None = None
+            try:
+                response = self._http.request(method, path, **kwargs)
+            except (httpx.ConnectError, httpx.RemoteProtocolError) as exc:
+                wait = self._core.delay(attempt, None)
+                if wait is None:
+                    raise WarpgraspError(
+                        None, f"cannot reach {self._core.base_url}: {exc}"
+                    ) from exc
+            else:
+                wait = self._core.delay(attempt, response)
+                if wait is None:
+                    return self._core.decode(response)
+            time.sleep(wait)
+            attempt += 1
+
+    def predict(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        **options: Any,
+    ) -> PredictResult:
+        """Objects in one frame. ``options``: classes, max_objects, include_mesh, mesh_format,
+        include_mask, seed."""
+        req = self._core.predict_request(color, depth, camera, options)
+        return PredictResult.model_validate(self._send("POST", "/predict", **req))
+
+    def models(self) -> dict[str, Any]:
+        return self._send("GET", "/v1/models")
+
+    def health(self) -> bool:
+        try:
+            return self._http.get("/healthz").status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class AsyncClient:
+    """Asynchronous client with the same methods as :class:`Client`, awaited."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        api_key: str | None = None,
+        timeout: float = 120.0,
+        max_retries: int = 3,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 10.0,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ):
+        self._core = _Core(base_url, api_key, timeout, max_retries, backoff_s, max_backoff_s)
+        self._http = httpx.AsyncClient(
+            base_url=self._core.base_url,
+            headers=self._core.headers,
+            timeout=timeout,
+            transport=transport,
+        )
+
+    async def _send(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
+        attempt = 0
+        while True:
+            response: httpx.Response | None = None
+            try:
+                response = await self._http.request(method, path, **kwargs)
+            except (httpx.ConnectError, httpx.RemoteProtocolError) as exc:
+                wait = self._core.delay(attempt, None)
+                if wait is None:
+                    raise WarpgraspError(
+                        None, f"cannot reach {self._core.base_url}: {exc}"
+                    ) from exc
+            else:
+                wait = self._core.delay(attempt, response)
+                if wait is None:
+                    return self._core.decode(response)
+            await asyncio.sleep(wait)
+            attempt += 1
+
+    async def predict(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        **options: Any,
+    ) -> PredictResult:
+        req = self._core.predict_request(color, depth, camera, options)
+        return PredictResult.model_validate(await self._send("POST", "/predict", **req))
+
+    async def models(self) -> dict[str, Any]:
+        return await self._send("GET", "/v1/models")
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()

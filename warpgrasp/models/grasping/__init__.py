@@ -1,0 +1,1 @@
+"""Gripper geometry, demonstrations, interaction warping of grasps, and collision checks."""

@@ -1,0 +1,26 @@
+"""Least-squares rigid transform between corresponding point sets (Kabsch / Umeyama, no scale)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The rotation and translation T (4, 4) minimising sum w |T source_i - target_i|²."""
+    src = np.asarray(source, dtype=np.float64)
+    dst = np.asarray(target, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+        raise ValueError(
+            f"kabsch needs two (N>=3, 3) arrays of equal shape, got {src.shape} and {dst.shape}"
+        )
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    cs, cd = w @ src, w @ dst
+    h = (src - cs).T @ ((dst - cd) * w[:, None])  # (3, 3)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    out = np.eye(4)
+    out[:3, :3] = r
+    out[:3, 3] = cd - r @ cs
+    return out

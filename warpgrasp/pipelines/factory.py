@@ -1,0 +1,32 @@
+"""Build the pipeline the settings ask for (detector, segmenter, device)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..settings import Settings
+from .perception import Perception
+from .predict import Pipeline
+
+
+def build_pipeline(
+    settings: Settings, shape_models: dict[str, Any], device: str = "cpu"
+) -> Pipeline:
+    detector = None
+    segmenter = None
+    if settings.detector == "grounding-dino":
+        from ..models.detectors.grounding_dino import GroundingDinoDetector
+
+        assert settings.grounding_dino_dir is not None
+        detector = GroundingDinoDetector(settings.grounding_dino_dir, device=device)
+    elif settings.detector == "detic":
+        from ..models.detectors.detic import DeticDetector
+
+        assert settings.detic_config is not None and settings.detic_checkpoint is not None
+        detector = DeticDetector(settings.detic_config, settings.detic_checkpoint, device=device)
+    if settings.segmenter == "sam":
+        from ..models.segmenters.sam import SamSegmenter
+
+        assert settings.sam_checkpoint is not None
+        segmenter = SamSegmenter(settings.sam_checkpoint, settings.sam_model_type, device=device)
+    return Pipeline(shape_models, Perception(detector=detector, segmenter=segmenter))

@@ -1,0 +1,163 @@
+"""The grasp stage: transfer every demonstration of an object's category (interaction
+warping), add model-free antipodal grasps from the observed cloud, reject grasps that hit the
+table or the scene, and rank the rest, best first."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..models.grasping.collision import below_plane, colliding_points
+from ..models.grasping.demonstration import Demonstration, transfer
+from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, points_in_box
+from .shape import ShapedObject, plane_frame_extents
+
+
+@dataclass
+class Candidate:
+    pose: np.ndarray  # gripper -> camera
+    width_m: float
+    source: str
+    score: float = 0.0
+    parts: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    max_grasps: int = 10
+    collision_points: int = 3  # more scene points than this inside the gripper: a collision
+    poor_fit_mm: float = (
+        4.0  # above this observed distance the fit is not trusted: geometric grasps too
+    )
+
+
+def _frame(approach: np.ndarray, closing: np.ndarray, tcp: np.ndarray) -> np.ndarray:
+    z = approach / np.linalg.norm(approach)
+    x = closing - (closing @ z) * z
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    pose[:3, 3] = tcp
+    return pose
+
+
+def geometric_grasps(
+    points: np.ndarray, up: np.ndarray, gripper: Gripper, margin: float = 0.01
+) -> list[Candidate]:
+    """Model-free grasps from an object's observed cloud: antipodal pairs across its principal
+    horizontal axes, from the top and from the side."""
+    box_pose, ext = plane_frame_extents(points, up)
+    rot, centre = box_pose[:3, :3], box_pose[:3, 3]
+    out = []
+    top = centre + rot[:, 2] * (ext[2] / 2)
+    for axis in (1, 0):  # the narrow horizontal axis first
+        width = ext[axis] + margin
+        if width > gripper.stroke_m:
+            continue
+        depth = min(gripper.pad_depth_m / 2 + 0.01, ext[2] * 0.6)
+        out.append(
+            Candidate(_frame(-rot[:, 2], rot[:, axis], top - rot[:, 2] * depth), width, "geometric")
+        )
+        other = 1 - axis
+        for sign in (1.0, -1.0):  # from the side, along the other horizontal axis
+            mid = centre + rot[:, other] * sign * max(0.0, ext[other] / 2 - gripper.pad_depth_m / 2)
+            out.append(
+                Candidate(_frame(-sign * rot[:, other], rot[:, axis], mid), width, "geometric")
+            )
+    return out
+
+
+class GraspStage:
+    def __init__(
+        self,
+        demonstrations: dict[str, list[Demonstration]],
+        gripper: Gripper = ROBOTIQ_2F85,
+        config: GraspConfig = GraspConfig(),
+    ):
+        self.demos = demonstrations
+        self.gripper = gripper
+        self.config = config
+
+    def candidates(self, obj: ShapedObject, up: np.ndarray | None) -> list[Candidate]:
+        cands: list[Candidate] = []
+        if obj.fit is not None:
+            for demo in self.demos.get(obj.label, []) + self.demos.get(obj.fit.model_name, []):
+                t = transfer(demo, obj.fit.completed, self.gripper)
+                if t is not None:
+                    cands.append(
+                        Candidate(
+                            t.pose,
+                            t.width_m,
+                            demo.name,
+                            parts={"kabsch_residual_mm": t.residual_m * 1000},
+                        )
+                    )
+        poor = obj.fit is None or obj.fit.observed_chamfer_m * 1000 > self.config.poor_fit_mm
+        if poor or not cands:
+            cands += geometric_grasps(
+                obj.cloud.points, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
+            )
+        return cands
+
+    def grasps(
+        self,
+        obj: ShapedObject,
+        scene_points: np.ndarray,
+        up: np.ndarray | None,
+        offset: float | None,
+        view_dir: np.ndarray | None = None,
+    ) -> list[Candidate]:
+        """Feasible grasps for one object, best first. scene_points: everything observed (camera
+        frame), other objects included; the object's own completed shape is checked too."""
+        own = obj.fit.completed if obj.fit is not None else obj.cloud.points
+        obstacles = np.vstack([scene_points, own])
+        kept = []
+        for c in self.candidates(obj, up):
+            if up is not None and offset is not None:
+                if c.pose[:3, 2] @ up > 0.2:  # approaching from below the table
+                    continue
+                if below_plane(c.pose, self.gripper, c.width_m, up, offset):
+                    continue
+            hits = colliding_points(c.pose, self.gripper, c.width_m, obstacles)
+            if hits > self.config.collision_points:
+                continue
+            self._score(c, obj, up, view_dir, hits)
+            kept.append(c)
+        kept.sort(key=lambda c: -c.score)
+        return kept[: self.config.max_grasps]
+
+    def _score(
+        self,
+        c: Candidate,
+        obj: ShapedObject,
+        up: np.ndarray | None,
+        view_dir: np.ndarray | None,
+        hits: int,
+    ) -> None:
+        held = points_in_box(obj.cloud.points, c.pose, self.gripper.closing_region(c.width_m)).sum()
+        straddle = min(
+            1.0, held / 30.0
+        )  # observed points between the pads: the fingers straddle the object
+        fit_mm = obj.fit.observed_chamfer_m * 1000 if obj.fit is not None else 5.0
+        fit = float(np.exp(-fit_mm / 3.0))
+        top_down = float(-c.pose[:3, 2] @ up) if up is not None else 0.0
+        toward_camera = float(c.pose[:3, 2] @ view_dir) if view_dir is not None else 0.0
+        clearance = 1.0 - min(1.0, hits / max(1, self.config.collision_points + 1))
+        c.parts.update(
+            {
+                "straddle": straddle,
+                "fit": fit,
+                "top_down": top_down,
+                "view": toward_camera,
+                "clearance": clearance,
+            }
+        )
+        c.score = (
+            0.4 * straddle
+            + 0.25 * fit
+            + 0.15 * max(0.0, top_down)
+            + 0.1 * max(0.0, toward_camera)
+            + 0.1 * clearance
+            - (0.1 if c.source == "geometric" else 0.0)
+        )

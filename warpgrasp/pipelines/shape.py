@@ -1,0 +1,245 @@
+"""The shape stage: name each object and fit its category model, or describe it by an oriented
+box on the table when no category explains it ("unknown")."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import trimesh
+
+from ..models.shape.inference import FitConfig, ShapeFit, ShapeFitter
+from ..models.shape.model import ShapeModel
+from ..results import FitInfo, Mesh, ObjectResult, Pose
+from .clouds import ObjectCloud
+
+# Detector vocabulary -> bundled category (open-vocabulary names a user or Detic may use).
+SYNONYMS = {
+    "mug": "mug",
+    "coffee mug": "mug",
+    "cup": "cup",
+    "glass": "cup",
+    "tumbler": "cup",
+    "paper cup": "cup",
+    "bowl": "bowl",
+    "plate": "plate",
+    "dish": "plate",
+    "bottle": "bottle",
+    "water bottle": "bottle",
+    "can": "can",
+    "tin": "can",
+    "soda can": "can",
+    "box": "box",
+    "cardboard": "box",
+    "cardboard box": "box",
+    "carton": "box",
+}
+
+
+# the cheap fit that names an object: few starts, steps and points
+QUICK_FIT = FitConfig(
+    mode="upright",
+    starts=12,
+    coarse_steps=40,
+    fine_steps=20,
+    survivors=2,
+    observed_points=300,
+    coarse_model_points=300,
+    fine_model_points=1000,
+)
+
+
+@dataclass(frozen=True)
+class NamingConfig:
+    quick_fit: FitConfig = QUICK_FIT
+    unknown_above_mm: float = 3.5  # best quick fit's mean observed distance above this: unknown
+    size_margin: float = 0.25  # relative slack on the size priors
+    finalists: int = 2  # candidates that get a full fit
+
+
+@dataclass
+class ShapedObject:
+    """An object after the shape stage."""
+
+    cloud: ObjectCloud
+    label: str
+    fit: ShapeFit | None  # None: no category explained it
+    box_pose: np.ndarray | None = None  # (4, 4) oriented box on the table, for unknown objects
+    box_extents: np.ndarray | None = None
+
+
+def plane_frame_extents(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An upright oriented box around a cloud: pose (4, 4) with z = up, x = principal horizontal
+    axis, origin at the box centre; and extents (3,)."""
+    up = up / np.linalg.norm(up)
+    centred = points - points.mean(0)
+    flat = centred - np.outer(centred @ up, up)
+    cov = flat.T @ flat
+    _, vecs = np.linalg.eigh(cov)
+    x = vecs[:, -1] - (vecs[:, -1] @ up) * up
+    x /= np.linalg.norm(x)
+    y = np.cross(up, x)
+    rot = np.column_stack([x, y, up])
+    local = points @ rot
+    lo, hi = local.min(0), local.max(0)
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = rot @ ((lo + hi) / 2)
+    return pose, hi - lo
+
+
+class ShapeStage:
+    """Holds one :class:`ShapeFitter` per category model."""
+
+    def __init__(
+        self,
+        models: dict[str, ShapeModel],
+        fit_config: FitConfig = FitConfig(mode="upright"),
+        naming: NamingConfig = NamingConfig(),
+    ):
+        self.fitters = {name: ShapeFitter(m, fit_config) for name, m in models.items()}
+        self.fit_config = fit_config
+        self.naming = naming
+
+    def category_for(self, label: str) -> str | None:
+        key = label.strip().lower()
+        if key in self.fitters:
+            return key
+        cat = SYNONYMS.get(key)
+        return cat if cat in self.fitters else None
+
+    def plausible(
+        self, name: str, obj: ObjectCloud, up: np.ndarray | None, plane_height: np.ndarray | None
+    ) -> bool:
+        """Does the object's observed size fit the category's size prior (when it has one)?"""
+        prior = self.fitters[name].model.metadata.get("size_prior_m")
+        if not prior or up is None or plane_height is None:
+            return True
+        m = self.naming.size_margin
+        height = float(np.percentile(plane_height, 98))
+        _, ext = plane_frame_extents(obj.points, up)
+        width = float(max(ext[0], ext[1]))
+        h_lo, h_hi = prior["height"]
+        w_lo, w_hi = prior["width"]
+        return (
+            (h_lo * (1 - m) - 0.01 <= height <= h_hi * (1 + m) + 0.01)
+            and (width <= w_hi * (1 + m) + 0.01)
+            and (width >= 0.4 * w_lo - 0.01)
+        )
+
+    def shape(
+        self,
+        obj: ObjectCloud,
+        up: np.ndarray | None = None,
+        plane_offset: float | None = None,
+        classes: Sequence[str] | None = None,
+        seed: int = 0,
+    ) -> ShapedObject:
+        """Label and fit one object. ``up``/``plane_offset``: the support plane n·x + d = 0."""
+        mode = "upright" if up is not None else "so3"
+        plane_height = (
+            obj.points @ up + plane_offset if up is not None and plane_offset is not None else None
+        )
+        cat = self.category_for(obj.label) if obj.label != "unknown" else None
+        if obj.label != "unknown" and cat is None:
+            return self._unknown(obj, obj.label, up)  # a detector's class we have no model for
+        if cat is not None:
+            cfg = replace(self.fit_config, mode=mode, seed=seed)
+            return ShapedObject(obj, obj.label, self.fitters[cat].fit(obj.points, up, cfg))
+        allowed = (
+            [c for c in (self.category_for(x) for x in classes) if c]
+            if classes
+            else list(self.fitters)
+        )
+        candidates = [c for c in dict.fromkeys(allowed) if self.plausible(c, obj, up, plane_height)]
+        if not candidates:
+            return self._unknown(obj, "unknown", up)
+        quick = replace(self.naming.quick_fit, mode=mode, seed=seed)
+        scored = []
+        for c in candidates:
+            f = self.fitters[c].fit(obj.points, up, quick)
+            scored.append((f.observed_chamfer_m * 1000.0, c))
+        scored.sort()
+        # the quick fits shortlist; full fits of the finalists decide (measured: quick fits alone
+        # confuse a mug with a can on synthetic scenes, full fits do not)
+        full = replace(self.fit_config, mode=mode, seed=seed)
+        finals = [(f.observed_chamfer_m, c, f) for _, c in scored[: self.naming.finalists]
+                  for f in [self.fitters[c].fit(obj.points, up, full)]]
+        best_m, best, fit = min(finals, key=lambda x: x[0])
+        if best_m * 1000.0 > self.naming.unknown_above_mm:
+            return self._unknown(obj, "unknown", up)
+        return ShapedObject(obj, best, fit)
+
+    def _unknown(self, obj: ObjectCloud, label: str, up: np.ndarray | None) -> ShapedObject:
+        if up is None:
+            up = -np.asarray(obj.points.mean(0)) / np.linalg.norm(obj.points.mean(0))
+        pose, ext = plane_frame_extents(obj.points, up)
+        return ShapedObject(obj, label, None, pose, ext)
+
+
+def object_result(
+    fit: ShapeFit,
+    object_id: int = 0,
+    label: str | None = None,
+    score: float = 1.0,
+    box_xyxy: list[float] | None = None,
+    num_points: int = 0,
+    include_mesh: bool = True,
+) -> ObjectResult:
+    """An :class:`ObjectResult` from a fitted shape (pose, scale, latent, fit info, mesh)."""
+    mesh = None
+    if include_mesh:
+        mesh = Mesh(vertices=np.round(fit.vertices, 6).tolist(), faces=fit.faces.tolist())
+    return ObjectResult(
+        id=object_id,
+        label=label or fit.model_name,
+        score=float(score),
+        box_xyxy=box_xyxy,
+        num_points=int(num_points),
+        pose=Pose.from_matrix(fit.pose),
+        scale=fit.scale.tolist(),
+        latent=fit.latent.tolist(),
+        fit=FitInfo(
+            loss=fit.loss,
+            model=fit.model_name,
+            mode=fit.mode,
+            observed_chamfer_mm=fit.observed_chamfer_m * 1000.0,
+            seconds=fit.seconds,
+        ),
+        mesh=mesh,
+    )
+
+
+def shaped_result(obj: ShapedObject, object_id: int, include_mesh: bool = True) -> ObjectResult:
+    """The result for a fitted or an unknown object."""
+    box = list(obj.cloud.box_xyxy)
+    if obj.fit is not None:
+        return object_result(
+            obj.fit, object_id, obj.label, obj.cloud.score, box, obj.cloud.num_points, include_mesh
+        )
+    assert obj.box_pose is not None and obj.box_extents is not None
+    t0 = time.perf_counter()
+    mesh = None
+    if include_mesh:
+        cube = trimesh.creation.box(extents=obj.box_extents, transform=obj.box_pose)
+        mesh = Mesh(vertices=np.round(cube.vertices, 6).tolist(), faces=cube.faces.tolist())
+    return ObjectResult(
+        id=object_id,
+        label=obj.label,
+        score=obj.cloud.score,
+        box_xyxy=box,
+        num_points=obj.cloud.num_points,
+        pose=Pose.from_matrix(obj.box_pose),
+        scale=obj.box_extents.tolist(),
+        latent=[],
+        fit=FitInfo(
+            loss=0.0,
+            model="none",
+            mode="box",
+            observed_chamfer_mm=0.0,
+            seconds=time.perf_counter() - t0,
+        ),
+        mesh=mesh,
+    )

@@ -1,0 +1,1 @@
+"""The HTTP service (FastAPI): ``warpgrasp serve``."""

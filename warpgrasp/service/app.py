@@ -1,0 +1,268 @@
+"""The FastAPI application. Models load once at start-up (lifespan); ``/readyz`` says when.
+
+``POST /predict`` runs the pipeline in a bounded worker pool off the event loop; admission is
+bounded too (503 + Retry-After beyond it), every request has a deadline (504), bodies are
+limited (413), and malformed input gets a 4xx whose ``detail`` names the field.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import time
+import uuid
+from collections.abc import AsyncIterator, Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+from fastapi import FastAPI, File, Form, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import ValidationError
+
+from .. import __version__
+from ..frames import CameraIntrinsics, FrameError, RGBDFrame, decode_color, decode_depth
+from ..results import PredictOptions, PredictResult
+from ..settings import Settings
+from .limits import Admission, BodyLimitMiddleware
+from .metrics import Metrics
+
+log = logging.getLogger("warpgrasp.service")
+
+PUBLIC_PATHS = {"/healthz"}
+
+
+class ServiceState:
+    """What the running service holds: settings, loaded models and pipeline, readiness."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.ready = False
+        self.shape_models: dict[str, Any] = {}
+        self.device = "cpu"
+        self.pipeline: Any = None
+        self.pool: ThreadPoolExecutor | None = None
+        self.admission = Admission(settings.workers, settings.queue_size)
+        self.metrics = Metrics()
+
+    def load(self) -> None:
+        from ..models.zoo import available, load_model
+        from ..pipelines.factory import build_pipeline
+
+        self.device = self.settings.resolved_device()
+        self.shape_models = {name: load_model(name) for name in available()}
+        self.pipeline = build_pipeline(self.settings, self.shape_models, self.device)
+        self.pool = ThreadPoolExecutor(
+            max_workers=self.settings.workers, thread_name_prefix="warpgrasp-worker"
+        )
+        self.ready = True
+
+
+def _error(
+    status: int, detail: str, field: str | None = None, headers: dict[str, str] | None = None
+) -> JSONResponse:
+    body: dict[str, Any] = {"detail": detail}
+    if field:
+        body["field"] = field
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    state = ServiceState(settings or Settings())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        t0 = time.perf_counter()
+        await asyncio.get_running_loop().run_in_executor(None, state.load)
+        log.info(
+            json.dumps(
+                {
+                    "event": "ready",
+                    "seconds": round(time.perf_counter() - t0, 2),
+                    "shape_models": len(state.shape_models),
+                    "device": state.device,
+                }
+            )
+        )
+        yield
+        state.ready = False
+        if state.pool is not None:
+            state.pool.shutdown(wait=True)  # in-flight work finishes before the process exits
+
+    app = FastAPI(
+        title="warpgrasp",
+        version=__version__,
+        lifespan=lifespan,
+        description="Grasp perception from one RGB-D frame: objects, meshes, poses, grasps.",
+    )
+    app.state.warpgrasp = state
+
+    @app.middleware("http")
+    async def request_context(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
+        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        t0 = time.perf_counter()
+        key = state.settings.api_key
+        if key and request.url.path not in PUBLIC_PATHS:
+            auth = request.headers.get("authorization", "")
+            token = auth[7:] if auth.lower().startswith("bearer ") else ""
+            if not hmac.compare_digest(token.encode(), key.encode()):
+                response: Response = _error(
+                    401,
+                    "missing or wrong API key: send 'Authorization: Bearer <key>'",
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
+                response.headers["X-Request-ID"] = rid
+                state.metrics.requests.labels(request.url.path, "401").inc()
+                return response
+        response = await call_next(request)
+        response.headers["X-Request-ID"] = rid
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        state.metrics.requests.labels(path, str(response.status_code)).inc()
+        state.metrics.latency.labels(path).observe(time.perf_counter() - t0)
+        if response.status_code >= 400:
+            state.metrics.errors.labels(str(response.status_code)).inc()
+        log.info(
+            json.dumps(
+                {
+                    "request_id": rid,
+                    "method": request.method,
+                    "path": request.url.path,
+                    "status": response.status_code,
+                    "ms": round((time.perf_counter() - t0) * 1000, 1),
+                }
+            )
+        )
+        return response
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errs = exc.errors()
+        first = errs[0] if errs else {"loc": [], "msg": "invalid request"}
+        loc = [str(x) for x in first.get("loc", []) if x not in ("body", "query")]
+        field = loc[0] if loc else None
+        return _error(422, f"{field or 'request'}: {first.get('msg')}", field)
+
+    @app.get("/healthz", tags=["health"])
+    def healthz() -> dict[str, str]:
+        """Liveness: the process answers."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"])
+    def readyz() -> JSONResponse:
+        """Readiness: models are loaded and requests will be served."""
+        if not state.ready:
+            return JSONResponse(
+                {"status": "loading"}, status_code=503, headers={"Retry-After": "1"}
+            )
+        return JSONResponse({"status": "ready"})
+
+    @app.get("/v1/models", tags=["models"])
+    def models() -> dict[str, Any]:
+        """The category models and backends this server runs."""
+        return {
+            "shape_models": [
+                {
+                    "name": n,
+                    "points": m.num_points,
+                    "vertices": m.num_vertices,
+                    "components": m.num_components,
+                    "size_prior_m": m.metadata.get("size_prior_m"),
+                }
+                for n, m in sorted(state.shape_models.items())
+            ],
+            "detector": state.settings.detector,
+            "segmenter": state.settings.segmenter,
+            "device": state.device,
+            "version": __version__,
+        }
+
+    @app.get("/metrics", tags=["health"])
+    def metrics() -> Response:
+        """Prometheus metrics."""
+        state.metrics.queue_depth.set(state.admission.in_flight)
+        return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.post(
+        "/predict",
+        response_model=PredictResult,
+        tags=["predict"],
+        responses={
+            413: {"description": "upload too large"},
+            422: {"description": "malformed input"},
+            503: {"description": "overloaded or not ready; retry after Retry-After seconds"},
+            504: {"description": "deadline exceeded"},
+        },
+    )
+    async def predict(
+        color: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")],
+        depth: Annotated[
+            UploadFile, File(description="16-bit PNG aligned to color, 0 = no reading")
+        ],
+        camera: Annotated[
+            str, Form(description="camera.json text: width, height, fx, fy, cx, cy, depth_scale")
+        ],
+        options: Annotated[
+            str | None,
+            Form(
+                description="JSON: classes, max_objects, include_mesh, "
+                "mesh_format, include_mask, seed"
+            ),
+        ] = None,
+    ) -> Response:
+        """Objects in one RGB-D frame, with meshes and poses. Form fields as in the README."""
+        if not state.ready or state.pipeline is None or state.pool is None:
+            return _error(
+                503, "the service is still loading its models", headers={"Retry-After": "2"}
+            )
+        try:
+            opts = PredictOptions.model_validate_json(options) if options else PredictOptions()
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            where = ".".join(str(x) for x in err.get("loc", ()))
+            return _error(
+                422, f"options{'.' + where if where else ''}: {err.get('msg')}", "options"
+            )
+        try:
+            cam = CameraIntrinsics.from_json(camera)
+            frame = RGBDFrame(
+                decode_color(await color.read()), decode_depth(await depth.read()), cam
+            )
+        except FrameError as exc:
+            return _error(422, str(exc), exc.field.split(".")[0])
+        if not state.admission.try_enter():
+            return _error(
+                503,
+                "server busy: all workers and queue slots are taken",
+                headers={"Retry-After": "1"},
+            )
+        loop = asyncio.get_running_loop()
+        try:
+            future = loop.run_in_executor(state.pool, state.pipeline.predict, frame, opts)
+            result: PredictResult = await asyncio.wait_for(
+                asyncio.shield(future), state.settings.deadline_s
+            )
+        except asyncio.TimeoutError:
+            return _error(
+                504, f"deadline of {state.settings.deadline_s} s exceeded (WARPGRASP_DEADLINE_S)"
+            )
+        except Exception:
+            log.exception("predict failed")
+            return _error(
+                500, "internal error while processing the frame; the request id is in X-Request-ID"
+            )
+        finally:
+            state.admission.leave()
+        for name, ms in result.timings_ms.items():
+            state.metrics.stage.labels(name.removesuffix("_ms")).observe(ms / 1000)
+        for obj in result.objects:
+            state.metrics.objects.labels(obj.label).inc()
+        return Response(result.model_dump_json(), media_type="application/json")
+
+    return BodyLimitMiddleware(app, int(state.settings.max_upload_mb * 1024 * 1024))  # type: ignore[return-value]
