@@ -135,7 +135,9 @@ REAL = [
 
 @pytest.mark.shared_data
 @pytest.mark.parametrize(("scene", "key", "category", "mode"), REAL)
-def test_real_clouds_are_explained(shared_data: Path, scene: str, key: str, category: str, mode: str) -> None:
+def test_real_clouds_are_explained(
+    shared_data: Path, scene: str, key: str, category: str, mode: str
+) -> None:
     with np.load(shared_data / "clouds" / f"{scene}.npz") as data:
         cloud = data[key].astype(np.float64)
     fit = fit_shape(load_model(category), cloud, up=np.array([0.0, 0.0, 1.0]), mode=mode)

@@ -23,7 +23,9 @@ def test_dbscan_cleaning_drops_planted_outliers_and_keeps_the_object() -> None:
     sphere = rng.normal(size=(3000, 3))
     sphere = 0.03 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
     obj = sphere[sphere[:, 2] < 0] + np.array([0.0, 0.0, 0.7])
-    far = rng.uniform(-0.3, 0.3, size=(60, 3)) + np.array([0.0, 0.0, 1.2])  # scattered flying pixels
+    far = rng.uniform(-0.3, 0.3, size=(60, 3)) + np.array(
+        [0.0, 0.0, 1.2]
+    )  # scattered flying pixels
     speck = rng.normal(size=(40, 3)) * 0.002 + np.array([0.15, 0.0, 0.7])  # a separate speck
     pts = np.vstack([obj, far, speck])
     keep = clean_cloud(pts, D435_640)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
-from ..models.shape.inference import FitConfig, ShapeFit, ShapeFitter
+from ..models.shape.inference import FitConfig, Mode, ShapeFit, ShapeFitter
 from ..models.shape.model import ShapeModel
 from ..results import FitInfo, Mesh, ObjectResult, Pose
 from .clouds import ObjectCloud
@@ -138,7 +138,7 @@ class ShapeStage:
         seed: int = 0,
     ) -> ShapedObject:
         """Label and fit one object. ``up``/``plane_offset``: the support plane n·x + d = 0."""
-        mode = "upright" if up is not None else "so3"
+        mode: Mode = "upright" if up is not None else "so3"
         plane_height = (
             obj.points @ up + plane_offset if up is not None and plane_offset is not None else None
         )
@@ -165,8 +165,11 @@ class ShapeStage:
         # the quick fits shortlist; full fits of the finalists decide (measured: quick fits alone
         # confuse a mug with a can on synthetic scenes, full fits do not)
         full = replace(self.fit_config, mode=mode, seed=seed)
-        finals = [(f.observed_chamfer_m, c, f) for _, c in scored[: self.naming.finalists]
-                  for f in [self.fitters[c].fit(obj.points, up, full)]]
+        finals = [
+            (f.observed_chamfer_m, c, f)
+            for _, c in scored[: self.naming.finalists]
+            for f in [self.fitters[c].fit(obj.points, up, full)]
+        ]
         best_m, best, fit = min(finals, key=lambda x: x[0])
         if best_m * 1000.0 > self.naming.unknown_above_mm:
             return self._unknown(obj, "unknown", up)

@@ -165,7 +165,9 @@ def _contrast(color: np.ndarray, mask: np.ndarray, ring_px: int = 6) -> float:
     y0, y1 = max(0, ys.min() - ring_px - 1), min(mask.shape[0], ys.max() + ring_px + 2)
     x0, x1 = max(0, xs.min() - ring_px - 1), min(mask.shape[1], xs.max() + ring_px + 2)
     crop = mask[y0:y1, x0:x1]
-    ring = ndimage.binary_dilation(crop, iterations=ring_px) & ~ndimage.binary_dilation(crop, iterations=2)
+    ring = ndimage.binary_dilation(crop, iterations=ring_px) & ~ndimage.binary_dilation(
+        crop, iterations=2
+    )
     c = color[y0:y1, x0:x1].astype(np.float64)
     if not ring.any():
         return float("inf")
@@ -224,7 +226,10 @@ def segment_tabletop(
         for mask in _masks_from_pixels(flat_pix, h, w, config.split_min_fraction):
             # a low, flat patch that looks like the table around it is a depth artefact of the
             # table (dark or shiny spots), not an object lying on it
-            if np.percentile(hk, 95) < config.low_object_m and _contrast(frame.color, mask) < config.min_contrast:
+            if (
+                np.percentile(hk, 95) < config.low_object_m
+                and _contrast(frame.color, mask) < config.min_contrast
+            ):
                 continue
             masks.append(mask)
     out = labels.reshape(h, w)

@@ -29,7 +29,7 @@ def octahedral_group() -> np.ndarray:
     return np.stack(mats)
 
 
-def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_angle(axis: np.ndarray | list[float] | tuple[float, ...], angle: float) -> np.ndarray:
     """Rotation matrix about a unit ``axis`` by ``angle`` radians (Rodrigues)."""
     axis = np.asarray(axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis)
