@@ -26,7 +26,7 @@ def test_importing_warpgrasp_does_not_need_detectron2() -> None:
 def test_detic_without_detectron2_says_how_to_install(tmp_path: Path) -> None:
     from warpgrasp.models.detectors.detic import DeticDetector
 
-    with pytest.raises(MissingBackendError, match="not on PyPI.*git clone"):
+    with pytest.raises(MissingBackendError, match=r"not on PyPI.*git clone"):
         DeticDetector(tmp_path / "cfg.yaml", tmp_path / "w.pth")
 
 

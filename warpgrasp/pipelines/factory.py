@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..models.detectors.base import Detector
 from ..settings import Settings
 from .perception import Perception
 from .predict import Pipeline
@@ -12,7 +13,7 @@ from .predict import Pipeline
 def build_pipeline(
     settings: Settings, shape_models: dict[str, Any], device: str = "cpu"
 ) -> Pipeline:
-    detector = None
+    detector: Detector | None = None
     segmenter = None
     if settings.detector == "grounding-dino":
         from ..models.detectors.grounding_dino import GroundingDinoDetector
