@@ -13,7 +13,7 @@ EXTRAS ?= dev,hf
 DEPS_HASH := $(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
 STAMP := $(VENV)/.installed-$(EXTRAS)-$(DEPS_HASH)
 
-.PHONY: serve test lint typecheck unit install system-deps zoo bench clean
+.PHONY: serve test lint format typecheck unit install system-deps zoo bench clean
 
 serve: install
 	$(VENV)/bin/warpgrasp serve --host $(HOST) --port $(PORT)
@@ -41,6 +41,10 @@ $(STAMP): pyproject.toml Makefile
 lint: install
 	$(VENV)/bin/ruff check warpgrasp tests bench
 	$(VENV)/bin/ruff format --check warpgrasp tests bench
+
+format: install
+	$(VENV)/bin/ruff format warpgrasp tests bench
+	$(VENV)/bin/ruff check --fix warpgrasp tests bench
 
 typecheck: install
 	$(VENV)/bin/mypy

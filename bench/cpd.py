@@ -36,7 +36,7 @@ def main() -> None:
     ]:
         t0 = time.perf_counter()
         reg = DeformableRegistration(
-            X=tgt, Y=src, alpha=alpha, beta=beta, max_iterations=iters, tolerance=1e-4, **kwargs
+            X=tgt, Y=src, alpha=alpha, beta=beta, max_iterations=iters, tolerance=0.0, **kwargs
         )
         warped, _ = reg.register()
         results[name] = (warped, time.perf_counter() - t0, reg.iteration)
@@ -44,7 +44,7 @@ def main() -> None:
         t0 = time.perf_counter()
         source = CPDSource.prepare(src, beta, rank)
         res = register_nonrigid(
-            source, tgt, alpha=alpha, beta=beta, max_iterations=iters, tolerance=1e-4
+            source, tgt, alpha=alpha, beta=beta, max_iterations=iters, tolerance=0.0
         )
         results[name] = (res.warped, time.perf_counter() - t0, res.iterations)
     t0 = time.perf_counter()
@@ -78,7 +78,7 @@ def main() -> None:
 
 Machine: {machine()}.
 A 1,500-point canonical mug cloud warped onto a 2,000-point cloud of another mug, alpha {alpha},
-beta {beta} m, at most {iters} iterations, tolerance 1e-4. In warp learning the source kernel and its
+beta {beta} m, exactly {iters} iterations each (tolerance 0). In warp learning the source kernel and its
 eigen-decomposition ({prep:.2f} s here) are computed once and reused for every instance.
 
 {text}

@@ -24,6 +24,12 @@ def free_port() -> int:
 def live_server(env: dict[str, str] | None = None, timeout: float = 60.0) -> Iterator[str]:
     """Yields the base URL of a server that has answered /readyz; kills it on exit."""
     port = free_port()
+    import tempfile
+
+    env = {
+        "WARPGRASP_DEMONSTRATIONS_DIR": tempfile.mkdtemp(prefix="warpgrasp-demos-"),
+        **(env or {}),
+    }
     exe = Path(sys.executable).with_name("warpgrasp")
     proc = subprocess.Popen(
         [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],

@@ -184,6 +184,79 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_store(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from .pipelines.demonstrations import DemonstrationStore
+    from .settings import Settings, SettingsError
+
+    try:
+        folder = args.dir or Settings.from_env().demonstrations_dir
+    except SettingsError as exc:
+        raise CLIError(str(exc)) from None
+    return DemonstrationStore(folder)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .models.grasping.demonstration import DemonstrationError
+
+    store = _demo_store(args)
+    if args.demo_command == "list":
+        for d in store.list():
+            print(
+                f"{d.name:<24} {d.category:<8} {d.gripper:<14} width {d.width_m * 1000:.0f} mm, "
+                f"self-error {d.metadata.get('self_error_mm', '?')} mm"
+            )
+        return 0
+    if args.demo_command == "rm":
+        try:
+            if not store.delete(args.name):
+                raise CLIError(f"no demonstration named {args.name!r} in {store.folder}")
+        except DemonstrationError as exc:
+            raise CLIError(str(exc)) from None
+        print(f"removed {args.name}")
+        return 0
+    from .frames import FrameError, RGBDFrame
+    from .models.zoo import available, load_model
+    from .pipelines.demonstrations import record_demonstration
+    from .pipelines.predict import Pipeline
+
+    try:
+        frame = RGBDFrame.load(args.frame_dir)
+        pose = np.asarray(json.loads(Path(args.gripper_pose).read_text()), dtype=np.float64)
+    except FrameError as exc:
+        raise CLIError(str(exc)) from None
+    except (OSError, ValueError, TypeError) as exc:
+        raise CLIError(f"--gripper-pose: need a JSON file holding a 4x4 matrix ({exc})") from None
+    box = tuple(float(v) for v in args.box.split(",")) if args.box else None
+    pixel = tuple(int(v) for v in args.pixel.split(",")) if args.pixel else None
+    if box is not None and len(box) != 4:
+        raise CLIError("--box takes x0,y0,x1,y1")
+    if pixel is not None and len(pixel) != 2:
+        raise CLIError("--pixel takes x,y")
+    if any(d.name == args.name for d in store.list()):
+        raise CLIError(f"a demonstration {args.name!r} exists in {store.folder}; remove it first")
+    pipeline = Pipeline({n: load_model(n) for n in available()})
+    try:
+        demo = record_demonstration(
+            pipeline,
+            frame,
+            args.cls,
+            pose,
+            args.name,
+            box,
+            pixel,  # type: ignore[arg-type]
+            args.gripper,
+            args.world,
+        )
+    except DemonstrationError as exc:
+        raise CLIError(str(exc)) from None
+    path = store.save(demo)
+    print(
+        f"wrote {path}: {demo.category}, {len(demo.canonical_indices)} held points, "
+        f"width {demo.width_m * 1000:.0f} mm, self-error {demo.metadata['self_error_mm']} mm"
+    )
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -258,6 +331,32 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--centre", choices=["bbox", "none"], default="bbox")
     le.add_argument("--seed", type=int, default=0)
     le.set_defaults(func=cmd_learn)
+
+    d = sub.add_parser("demo", help="one-shot grasp demonstrations: add, list, rm")
+    dsub = d.add_subparsers(dest="demo_command", required=True)
+    da = dsub.add_parser("add", help="record the gripper pose on an object in a saved frame")
+    da.add_argument("frame_dir")
+    da.add_argument("--class", dest="cls", required=True)
+    da.add_argument(
+        "--gripper-pose", required=True, help="JSON file: 4x4 gripper pose at grasp time"
+    )
+    da.add_argument("--name", required=True)
+    da.add_argument("--box", help="x0,y0,x1,y1 around the object")
+    da.add_argument("--pixel", help="x,y on the object")
+    da.add_argument(
+        "--world", action="store_true", help="the pose is in the world frame (needs extrinsics)"
+    )
+    da.add_argument("--gripper", default="robotiq_2f85")
+    for sp in (
+        da,
+        dsub.add_parser("list", help="list the demonstrations"),
+        dsub.add_parser("rm", help="remove one"),
+    ):
+        sp.add_argument(
+            "--dir", help="demonstrations folder (default: WARPGRASP_DEMONSTRATIONS_DIR)"
+        )
+    dsub.choices["rm"].add_argument("name")
+    d.set_defaults(func=cmd_demo)
 
     m = sub.add_parser("models", help="list the category models available")
     m.add_argument("--json", action="store_true")

@@ -35,7 +35,7 @@ class Settings(BaseModel):
     workers: int = Field(default=1, ge=1, le=64)
     queue_size: int = Field(default=4, ge=0, le=1024)
     deadline_s: float = Field(default=60.0, gt=0)
-    demonstrations_dir: Path | None = None
+    demonstrations_dir: Path = Path("~/.local/share/warpgrasp/demonstrations")
 
     @field_validator("sam_checkpoint", "detic_config", "detic_checkpoint", "grounding_dino_dir")
     @classmethod

@@ -82,9 +82,25 @@ class GraspStage:
     def candidates(self, obj: ShapedObject, up: np.ndarray | None) -> list[Candidate]:
         cands: list[Candidate] = []
         if obj.fit is not None:
-            for demo in self.demos.get(obj.label, []) + self.demos.get(obj.fit.model_name, []):
+            categories = dict.fromkeys(
+                [obj.fit.model_name, obj.label]
+            )  # the model's, then a detector's name
+            for demo in [d for c in categories for d in self.demos.get(c, [])]:
                 t = transfer(demo, obj.fit.completed, self.gripper)
-                if t is not None:
+                if t is not None and demo.metadata.get("source") == "user":
+                    extra = {
+                        "user": 1.0,
+                        "self_error_mm": float(demo.metadata.get("self_error_mm", 0.0)),
+                    }
+                    cands.append(
+                        Candidate(
+                            t.pose,
+                            t.width_m,
+                            demo.name,
+                            parts={"kabsch_residual_mm": t.residual_m * 1000, **extra},
+                        )
+                    )
+                elif t is not None:
                     cands.append(
                         Candidate(
                             t.pose,
@@ -161,3 +177,7 @@ class GraspStage:
             + 0.1 * clearance
             - (0.1 if c.source == "geometric" else 0.0)
         )
+        # a user's demonstration is what they asked for: ahead of the bundled ones, ranked among
+        # themselves by how well each predicts itself (the paper's heuristic)
+        if c.parts.get("user"):
+            c.score += 0.1 - 0.002 * min(25.0, c.parts.get("self_error_mm", 0.0))

@@ -43,6 +43,16 @@ class Pipeline:
         )
         self.grasps = GraspStage(demos)
 
+    def set_user_demonstrations(self, demos: list[Demonstration]) -> None:
+        """Replace the user demonstrations (bundled ones stay); one atomic swap, so a predict
+        running in a worker sees either the old set or the new one."""
+        merged: dict[str, list[Demonstration]] = {}
+        for cat, items in self.grasps.demos.items():
+            merged[cat] = [d for d in items if d.metadata.get("source") != "user"]
+        for d in demos:
+            merged.setdefault(d.category, []).append(d)
+        self.grasps.demos = merged
+
     def predict(self, frame: RGBDFrame, options: PredictOptions | None = None) -> PredictResult:
         opts = options or PredictOptions()
         t0 = time.perf_counter()

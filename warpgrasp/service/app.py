@@ -56,6 +56,10 @@ class ServiceState:
         self.device = self.settings.resolved_device()
         self.shape_models = {name: load_model(name) for name in available()}
         self.pipeline = build_pipeline(self.settings, self.shape_models, self.device)
+        from ..pipelines.demonstrations import DemonstrationStore
+
+        self.demos = DemonstrationStore(self.settings.demonstrations_dir)
+        self.pipeline.set_user_demonstrations(self.demos.list())
         self.pool = ThreadPoolExecutor(
             max_workers=self.settings.workers, thread_name_prefix="warpgrasp-worker"
         )
@@ -264,5 +268,112 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         for obj in result.objects:
             state.metrics.objects.labels(obj.label).inc()
         return Response(result.model_dump_json(), media_type="application/json")
+
+    def _demo_json(d: Any) -> dict[str, Any]:
+        return {
+            "name": d.name,
+            "category": d.category,
+            "gripper": d.gripper,
+            "width_m": d.width_m,
+            "held_points": len(d.canonical_indices),
+            **{k: v for k, v in d.metadata.items() if k != "name"},
+        }
+
+    @app.get("/v1/demonstrations", tags=["demonstrations"])
+    def list_demonstrations() -> dict[str, Any]:
+        """The user's demonstrations (the bundled ones are listed by /v1/models)."""
+        if not state.ready:
+            return {"demonstrations": []}
+        return {"demonstrations": [_demo_json(d) for d in state.demos.list()]}
+
+    @app.post(
+        "/v1/demonstrations",
+        tags=["demonstrations"],
+        status_code=201,
+        responses={409: {"description": "a demonstration of that name exists"}},
+    )
+    async def add_demonstration(
+        color: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")],
+        depth: Annotated[UploadFile, File(description="16-bit PNG aligned to color")],
+        camera: Annotated[str, Form(description="camera.json text")],
+        category: Annotated[str, Form(description="the object's category, e.g. mug")],
+        gripper_pose: Annotated[str, Form(description="4x4 gripper pose at grasp time, JSON")],
+        name: Annotated[str, Form(description="a name for the demonstration")],
+        box: Annotated[str | None, Form(description="[x0, y0, x1, y1] around the object")] = None,
+        pixel: Annotated[str | None, Form(description="[x, y] on the object")] = None,
+        frame_of_pose: Annotated[
+            str, Form(description="camera | world (needs extrinsics)")
+        ] = "camera",
+        gripper: Annotated[str, Form(description="robotiq_2f85 | franka_hand")] = "robotiq_2f85",
+    ) -> JSONResponse:
+        """Record a one-shot grasp demonstration; from then on /predict transfers it."""
+        from ..models.grasping.demonstration import DemonstrationError
+        from ..pipelines.demonstrations import record_demonstration
+
+        if not state.ready:
+            return _error(
+                503, "the service is still loading its models", headers={"Retry-After": "2"}
+            )
+        try:
+            pose = json.loads(gripper_pose)
+            box_v = tuple(float(v) for v in json.loads(box)) if box else None
+            pixel_v = tuple(int(v) for v in json.loads(pixel)) if pixel else None
+        except (json.JSONDecodeError, TypeError, ValueError) as exc:
+            return _error(
+                422, f"gripper_pose/box/pixel: not valid JSON numbers ({exc})", "gripper_pose"
+            )
+        if box_v is not None and len(box_v) != 4:
+            return _error(422, "box: must be [x0, y0, x1, y1]", "box")
+        if pixel_v is not None and len(pixel_v) != 2:
+            return _error(422, "pixel: must be [x, y]", "pixel")
+        if frame_of_pose not in ("camera", "world"):
+            return _error(422, "frame_of_pose: must be camera or world", "frame_of_pose")
+        try:
+            frame = RGBDFrame(
+                decode_color(await color.read()),
+                decode_depth(await depth.read()),
+                CameraIntrinsics.from_json(camera),
+            )
+        except FrameError as exc:
+            return _error(422, str(exc), exc.field.split(".")[0])
+        if any(d.name == name for d in state.demos.list()):
+            return _error(409, f"name: a demonstration {name!r} exists; DELETE it first", "name")
+        if not state.admission.try_enter():
+            return _error(503, "server busy", headers={"Retry-After": "1"})
+        try:
+            demo = await asyncio.get_running_loop().run_in_executor(
+                state.pool,
+                lambda: record_demonstration(
+                    state.pipeline,
+                    frame,
+                    category,
+                    pose,
+                    name,
+                    box_v,  # type: ignore[arg-type]
+                    pixel_v,
+                    gripper,
+                    frame_of_pose == "world",
+                ),
+            )  # type: ignore[arg-type]
+            state.demos.save(demo)
+        except (DemonstrationError, ValueError) as exc:
+            return _error(422, str(exc), "demonstration")
+        finally:
+            state.admission.leave()
+        state.pipeline.set_user_demonstrations(state.demos.list())
+        return JSONResponse(_demo_json(demo), status_code=201)
+
+    @app.delete("/v1/demonstrations/{name}", tags=["demonstrations"])
+    def delete_demonstration(name: str) -> JSONResponse:
+        from ..models.grasping.demonstration import DemonstrationError
+
+        try:
+            gone = state.demos.delete(name)
+        except DemonstrationError as exc:
+            return _error(422, str(exc), "name")
+        if not gone:
+            return _error(404, f"no demonstration named {name!r}", "name")
+        state.pipeline.set_user_demonstrations(state.demos.list())
+        return JSONResponse({"deleted": name})
 
     return BodyLimitMiddleware(app, int(state.settings.max_upload_mb * 1024 * 1024))  # type: ignore[return-value]

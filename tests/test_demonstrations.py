@@ -1,0 +1,192 @@
+"""A user's one-shot demonstration, through the CLI and through HTTP, changes what /predict
+returns: it is transferred to the other mug in the frame."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from warpgrasp.frames import encode_png
+from warpgrasp.models.shape.learning import sample_surface
+from warpgrasp.models.zoo.demos import demo_poses
+from warpgrasp.synthetic import tabletop_scene
+
+from .live_server import live_server
+
+EXE = shutil.which("warpgrasp") or str(Path(sys.executable).with_name("warpgrasp"))
+
+
+@pytest.fixture(scope="module")
+def two_mugs():
+    scene = tabletop_scene(["mug", "mug"], seed=21, distance=0.75)
+    obj = scene.objects[0]
+    canon = obj.mesh.copy()
+    canon.apply_transform(np.linalg.inv(obj.pose))  # back to the mug's own frame
+    rim = demo_poses("mug", sample_surface(canon, 4000, seed=0))["rim"]
+    gripper_cam = np.linalg.inv(scene.camera_pose) @ obj.pose @ rim
+    ys, xs = np.nonzero(scene.masks == 0)
+    box = [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())]
+    return scene, gripper_cam, box
+
+
+def frame_form(scene):
+    f = scene.frame
+    return (
+        {
+            "color": ("c.png", encode_png(f.color), "image/png"),
+            "depth": ("d.png", encode_png(f.depth), "image/png"),
+        },
+        {"camera": json.dumps(f.camera.to_json())},
+    )
+
+
+def test_demonstration_over_http_changes_predict(tmp_path: Path, two_mugs) -> None:
+    scene, pose, box = two_mugs
+    with live_server({"WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path / "demos")}) as url:
+        files, data = frame_form(scene)
+        before = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        assert not any(g["source"] == "my_rim" for o in before["objects"] for g in o["grasps"])
+        r = httpx.post(
+            f"{url}/v1/demonstrations",
+            files=files,
+            timeout=120,
+            data={
+                **data,
+                "category": "mug",
+                "gripper_pose": json.dumps(pose.tolist()),
+                "name": "my_rim",
+                "box": json.dumps(box),
+            },
+        )
+        assert r.status_code == 201, r.text
+        assert r.json()["name"] == "my_rim" and r.json()["held_points"] >= 12
+        assert [
+            d["name"] for d in httpx.get(f"{url}/v1/demonstrations").json()["demonstrations"]
+        ] == ["my_rim"]
+        dup = httpx.post(
+            f"{url}/v1/demonstrations",
+            files=files,
+            timeout=60,
+            data={
+                **data,
+                "category": "mug",
+                "gripper_pose": json.dumps(pose.tolist()),
+                "name": "my_rim",
+            },
+        )
+        assert dup.status_code == 409
+        after = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        mugs = [o for o in after["objects"] if o["label"] == "mug"]
+        assert len(mugs) == 2
+        with_demo = [o for o in mugs if any(g["source"] == "my_rim" for g in o["grasps"])]
+        assert len(with_demo) == 2  # the demonstration transfers to the other mug too
+        for o in with_demo:
+            assert o["grasps"][0]["source"] == "my_rim"  # and the user's demonstration ranks first
+        assert httpx.delete(f"{url}/v1/demonstrations/my_rim").status_code == 200
+        assert httpx.delete(f"{url}/v1/demonstrations/my_rim").status_code == 404
+        gone = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        assert not any(g["source"] == "my_rim" for o in gone["objects"] for g in o["grasps"])
+
+
+def test_bad_demonstrations_are_refused(tmp_path: Path, two_mugs) -> None:
+    scene, pose, box = two_mugs
+    with live_server({"WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path / "d")}) as url:
+        files, data = frame_form(scene)
+        far = pose.copy()
+        far[:3, 3] += [1.0, 0.0, 0.0]  # a metre away from any object
+        cases = [
+            (
+                {
+                    "category": "mug",
+                    "gripper_pose": json.dumps(far.tolist()),
+                    "name": "x",
+                    "box": json.dumps(box),
+                },
+                "holds 0 points",
+            ),
+            (
+                {"category": "teapot", "gripper_pose": json.dumps(pose.tolist()), "name": "x"},
+                "no shape model",
+            ),
+            ({"category": "mug", "gripper_pose": "[[1, 0]]", "name": "x"}, "4x4"),
+            (
+                {"category": "mug", "gripper_pose": json.dumps(pose.tolist()), "name": "x"},
+                "say which",
+            ),
+            (
+                {
+                    "category": "mug",
+                    "gripper_pose": json.dumps(pose.tolist()),
+                    "name": "../evil",
+                    "box": json.dumps(box),
+                },
+                "name",
+            ),
+        ]
+        for extra, message in cases:
+            r = httpx.post(
+                f"{url}/v1/demonstrations", files=files, data={**data, **extra}, timeout=120
+            )
+            assert r.status_code == 422, (extra, r.text)
+            assert message in r.json()["detail"], (message, r.json())
+        assert httpx.get(f"{url}/v1/demonstrations").json()["demonstrations"] == []
+
+
+def test_demonstration_through_the_cli(tmp_path: Path, two_mugs) -> None:
+    scene, pose, box = two_mugs
+    frame_dir = scene.frame.save(tmp_path / "frame")
+    (tmp_path / "pose.json").write_text(json.dumps(pose.tolist()))
+    demos = tmp_path / "demos"
+    out = subprocess.run(
+        [
+            EXE,
+            "demo",
+            "add",
+            str(frame_dir),
+            "--class",
+            "mug",
+            "--gripper-pose",
+            str(tmp_path / "pose.json"),
+            "--name",
+            "cli_rim",
+            "--box",
+            ",".join(map(str, box)),
+            "--dir",
+            str(demos),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    assert (demos / "cli_rim.npz").is_file()
+    listed = subprocess.run(
+        [EXE, "demo", "list", "--dir", str(demos)], capture_output=True, text=True, timeout=60
+    )
+    assert "cli_rim" in listed.stdout
+    # the service started on that folder transfers it
+    with live_server({"WARPGRASP_DEMONSTRATIONS_DIR": str(demos)}) as url:
+        files, data = frame_form(scene)
+        res = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        assert any(g["source"] == "cli_rim" for o in res["objects"] for g in o["grasps"])
+    rm = subprocess.run(
+        [EXE, "demo", "rm", "cli_rim", "--dir", str(demos)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert rm.returncode == 0 and not (demos / "cli_rim.npz").exists()
+    bad = subprocess.run(
+        [EXE, "demo", "rm", "cli_rim", "--dir", str(demos)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "no demonstration" in bad.stderr

@@ -1,0 +1,145 @@
+"""One-shot demonstrations from the user: record the gripper pose on an object in a frame, keep
+it in a folder, and make ``/predict`` transfer it to new instances from then on."""
+
+from __future__ import annotations
+
+import re
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..frames import RGBDFrame
+from ..models.grasping.demonstration import (
+    Demonstration,
+    DemonstrationError,
+    make_demonstration,
+    transfer,
+)
+from ..models.grasping.gripper import GRIPPERS
+from ..models.shape.inference import Mode
+from .predict import Pipeline
+
+NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class DemonstrationStore:
+    """A folder of demonstration files, ``NAME.npz``; safe to use from several threads."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder).expanduser()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+
+    def _path(self, name: str) -> Path:
+        if not NAME.match(name):
+            raise DemonstrationError(f"name {name!r}: use 1-64 letters, digits, '.', '_' or '-'")
+        return self.folder / f"{name}.npz"
+
+    def list(self) -> list[Demonstration]:
+        out = []
+        for p in sorted(self.folder.glob("*.npz")):
+            try:
+                out.append(Demonstration.load(p))
+            except DemonstrationError:
+                continue  # a broken file is skipped, not fatal
+        return out
+
+    def save(self, demo: Demonstration) -> Path:
+        with self._lock:
+            return demo.save(self._path(demo.name))
+
+    def delete(self, name: str) -> bool:
+        path = self._path(name)
+        with self._lock:
+            if not path.exists():
+                return False
+            path.unlink()
+            return True
+
+
+def pick_object(
+    masks: list[np.ndarray],
+    box: tuple[float, float, float, float] | None,
+    pixel: tuple[int, int] | None,
+) -> int:
+    """Index of the object a user means: the mask containing ``pixel`` (x, y), or the one that
+    covers most of ``box``; with neither, the only object."""
+    if not masks:
+        raise DemonstrationError("no object was found in the frame")
+    if pixel is not None:
+        x, y = pixel
+        for i, m in enumerate(masks):
+            if 0 <= y < m.shape[0] and 0 <= x < m.shape[1] and m[y, x]:
+                return i
+        raise DemonstrationError(f"no object at pixel ({x}, {y})")
+    if box is not None:
+        x0, y0, x1, y1 = (round(float(v)) for v in box)
+        overlap = [int(m[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)].sum()) for m in masks]
+        if max(overlap) == 0:
+            raise DemonstrationError(f"no object inside box {box}")
+        return int(np.argmax(overlap))
+    if len(masks) > 1:
+        raise DemonstrationError(
+            f"{len(masks)} objects in the frame: say which with a box or a pixel"
+        )
+    return 0
+
+
+def record_demonstration(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    category: str,
+    gripper_pose: np.ndarray,
+    name: str,
+    box: tuple[float, float, float, float] | None = None,
+    pixel: tuple[int, int] | None = None,
+    gripper: str = "robotiq_2f85",
+    world: bool = False,
+) -> Demonstration:
+    """Fit the chosen object and record what the gripper at ``gripper_pose`` (camera frame, or
+    world frame with ``world`` and the frame's extrinsics) holds of it."""
+    pose = np.asarray(gripper_pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise DemonstrationError("gripper_pose must be a finite 4x4 matrix")
+    if not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-3) or not np.allclose(
+        pose[3], [0, 0, 0, 1]
+    ):
+        raise DemonstrationError(
+            "gripper_pose must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
+        )
+    if world:
+        if frame.camera.extrinsics is None:
+            raise DemonstrationError("a world-frame gripper_pose needs camera.extrinsics")
+        pose = np.linalg.inv(frame.camera.extrinsics) @ pose
+    if gripper not in GRIPPERS:
+        raise DemonstrationError(f"unknown gripper {gripper!r}; known: {sorted(GRIPPERS)}")
+    cat = pipeline.shapes.category_for(category)
+    if cat is None:
+        raise DemonstrationError(
+            f"no shape model for {category!r}; available: {sorted(pipeline.shapes.fitters)}"
+        )
+    seen = pipeline.perception(frame, [category])
+    idx = pick_object([o.mask for o in seen.objects], box, pixel)
+    obj = seen.objects[idx]
+    up = seen.plane.normal if seen.plane is not None else None
+    mode: Mode = "upright" if up is not None else "so3"
+    fitter = pipeline.shapes.fitters[cat]
+    fit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode))
+    g = GRIPPERS[gripper]
+    demo = make_demonstration(name, cat, g, pose, fit.completed, fit.pose, fit.latent, fit.scale)
+    # the paper's check of a demonstration: predict it back from a second, independent fit of
+    # the same object; a demonstration that does not predict itself is ranked lower
+    refit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode, seed=1))
+    back = transfer(demo, refit.completed, g)
+    err = float("inf") if back is None else float(np.linalg.norm(back.pose[:3, 3] - pose[:3, 3]))
+    demo.metadata.update(
+        {
+            "source": "user",
+            "self_error_mm": round(err * 1000, 2),
+            "frame_id": frame.frame_id,
+            "fit_observed_mm": round(fit.observed_chamfer_m * 1000, 2),
+        }
+    )
+    return demo
