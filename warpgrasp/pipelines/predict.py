@@ -64,9 +64,9 @@ class Pipeline:
         offset = seen.plane.offset if seen.plane is not None else None
         include_mesh = opts.include_mesh and opts.mesh_format != "none"
         objects: list[ObjectResult] = []
-        shaped_objects = [
-            self.shapes.shape(obj, up, offset, opts.classes, seed=opts.seed) for obj in seen.objects
-        ]
+        shaped_objects = self.shapes.shape_many(
+            seen.objects, up, offset, opts.classes, seed=opts.seed
+        )
         timings["shape_ms"] = (time.perf_counter() - t1) * 1000
         t2 = time.perf_counter()
         scene = self._scene_points(frame, up, offset)

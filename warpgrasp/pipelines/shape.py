@@ -138,42 +138,85 @@ class ShapeStage:
         seed: int = 0,
     ) -> ShapedObject:
         """Label and fit one object. ``up``/``plane_offset``: the support plane n·x + d = 0."""
+        return self.shape_many([obj], up, plane_offset, classes, seed)[0]
+
+    def _fit_groups(
+        self,
+        jobs: list[tuple[int, str]],
+        objects: list[ObjectCloud],
+        up: np.ndarray | None,
+        config: FitConfig,
+    ) -> dict[tuple[int, str], ShapeFit]:
+        """Run (object index, category) fits, batched per category model."""
+        out: dict[tuple[int, str], ShapeFit] = {}
+        for cat in dict.fromkeys(c for _, c in jobs):
+            idx = [i for i, c in jobs if c == cat]
+            for i, fit in zip(
+                idx,
+                self.fitters[cat].fit_many([objects[i].points for i in idx], up, config),
+                strict=True,
+            ):
+                out[(i, cat)] = fit
+        return out
+
+    def shape_many(
+        self,
+        objects: list[ObjectCloud],
+        up: np.ndarray | None = None,
+        plane_offset: float | None = None,
+        classes: Sequence[str] | None = None,
+        seed: int = 0,
+    ) -> list[ShapedObject]:
+        """Label and fit every object of a frame; the fits of one category run batched."""
         mode: Mode = "upright" if up is not None else "so3"
-        plane_height = (
-            obj.points @ up + plane_offset if up is not None and plane_offset is not None else None
-        )
-        cat = self.category_for(obj.label) if obj.label != "unknown" else None
-        if obj.label != "unknown" and cat is None:
-            return self._unknown(obj, obj.label, up)  # a detector's class we have no model for
-        if cat is not None:
-            cfg = replace(self.fit_config, mode=mode, seed=seed)
-            return ShapedObject(obj, obj.label, self.fitters[cat].fit(obj.points, up, cfg))
+        full = replace(self.fit_config, mode=mode, seed=seed)
+        quick = replace(self.naming.quick_fit, mode=mode, seed=seed)
         allowed = (
             [c for c in (self.category_for(x) for x in classes) if c]
             if classes
             else list(self.fitters)
         )
-        candidates = [c for c in dict.fromkeys(allowed) if self.plausible(c, obj, up, plane_height)]
-        if not candidates:
-            return self._unknown(obj, "unknown", up)
-        quick = replace(self.naming.quick_fit, mode=mode, seed=seed)
-        scored = []
-        for c in candidates:
-            f = self.fitters[c].fit(obj.points, up, quick)
-            scored.append((f.observed_chamfer_m * 1000.0, c))
-        scored.sort()
+        result: dict[int, ShapedObject] = {}
+        named: list[tuple[int, str]] = []  # objects whose category the detector gave
+        shortlist: list[tuple[int, str]] = []  # (object, candidate) quick fits for the rest
+        for i, obj in enumerate(objects):
+            if obj.label != "unknown":
+                cat = self.category_for(obj.label)
+                if cat is None:
+                    result[i] = self._unknown(obj, obj.label, up)  # a class we have no model for
+                else:
+                    named.append((i, cat))
+                continue
+            height = (
+                obj.points @ up + plane_offset
+                if up is not None and plane_offset is not None
+                else None
+            )
+            cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, obj, up, height)]
+            if not cands:
+                result[i] = self._unknown(obj, "unknown", up)
+            shortlist += [(i, c) for c in cands]
+        quick_fits = self._fit_groups(shortlist, objects, up, quick)
         # the quick fits shortlist; full fits of the finalists decide (measured: quick fits alone
         # confuse a mug with a can on synthetic scenes, full fits do not)
-        full = replace(self.fit_config, mode=mode, seed=seed)
-        finals = [
-            (f.observed_chamfer_m, c, f)
-            for _, c in scored[: self.naming.finalists]
-            for f in [self.fitters[c].fit(obj.points, up, full)]
-        ]
-        best_m, best, fit = min(finals, key=lambda x: x[0])
-        if best_m * 1000.0 > self.naming.unknown_above_mm:
-            return self._unknown(obj, "unknown", up)
-        return ShapedObject(obj, best, fit)
+        finalists: list[tuple[int, str]] = list(named)
+        for i in dict.fromkeys(i for i, _ in shortlist):
+            ranked = sorted(
+                (quick_fits[(i, c)].observed_chamfer_m, c) for j, c in shortlist if j == i
+            )
+            finalists += [(i, c) for _, c in ranked[: self.naming.finalists]]
+        full_fits = self._fit_groups(finalists, objects, up, full)
+        for i, cat in named:
+            result[i] = ShapedObject(objects[i], objects[i].label, full_fits[(i, cat)])
+        for i in dict.fromkeys(i for i, _ in shortlist):
+            best_m, best = min(
+                (full_fits[(i, c)].observed_chamfer_m, c) for j, c in finalists if j == i
+            )
+            if best_m * 1000.0 > self.naming.unknown_above_mm:
+                result[i] = self._unknown(objects[i], "unknown", up)
+            else:
+                result[i] = ShapedObject(objects[i], best, full_fits[(i, best)])
+        return [result[i] for i in range(len(objects))]
 
     def _unknown(self, obj: ObjectCloud, label: str, up: np.ndarray | None) -> ShapedObject:
         if up is None:

@@ -18,6 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
+import numpy as np
 from fastapi import FastAPI, File, Form, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -47,6 +48,7 @@ class ServiceState:
         self.pipeline: Any = None
         self.pool: ThreadPoolExecutor | None = None
         self.admission = Admission(settings.workers, settings.queue_size)
+        self.latency_s = 1.0  # running mean of /predict time, for an honest Retry-After
         self.metrics = Metrics()
 
     def load(self) -> None:
@@ -241,11 +243,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except FrameError as exc:
             return _error(422, str(exc), exc.field.split(".")[0])
         if not state.admission.try_enter():
+            wait = max(1, int(np.ceil(state.latency_s)))
             return _error(
                 503,
                 "server busy: all workers and queue slots are taken",
-                headers={"Retry-After": "1"},
+                headers={"Retry-After": str(wait)},
             )
+        t_start = time.perf_counter()
         loop = asyncio.get_running_loop()
         try:
             future = loop.run_in_executor(state.pool, state.pipeline.predict, frame, opts)
@@ -263,6 +267,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         finally:
             state.admission.leave()
+        state.latency_s = 0.8 * state.latency_s + 0.2 * (time.perf_counter() - t_start)
         for name, ms in result.timings_ms.items():
             state.metrics.stage.labels(name.removesuffix("_ms")).observe(ms / 1000)
         for obj in result.objects:

@@ -194,12 +194,13 @@ class ShapeFitter:
     ) -> torch.Tensor:
         """Per-start objective (S,) on the observed points obs (K, 3) and model indices idx."""
         x = self._points(st, idx, up_base)  # (S, M, 3)
+        obs = obs if obs.dim() == 3 else obs[None].expand(x.shape[0], -1, -1)  # (S, K, 3)
         with torch.no_grad():  # nearest model point per observed point; no gradient needed
             o32, x32 = obs.float(), x.float()  # float32 search: ~2x faster, same neighbours
-            d2 = x32.square().sum(-1)[:, None, :] - 2.0 * o32[None] @ x32.transpose(1, 2)
+            d2 = x32.square().sum(-1)[:, None, :] - 2.0 * o32 @ x32.transpose(1, 2)
             nn = d2.argmin(-1)  # (S, K); |obs|² is constant per row and left out
         matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))  # (S, K, 3)
-        fit = (matched - obs[None]).square().sum(-1).mean(-1)
+        fit = (matched - obs).square().sum(-1).mean(-1)
         size = x.square().sum(-1).amax(-1)
         prior = st.params["z"].square().mean(-1)
         return fit + self.config.size_weight * size + self.config.latent_prior * prior
@@ -258,87 +259,134 @@ class ShapeFitter:
     ) -> ShapeFit:
         """Fit the model to ``cloud`` (K, 3) metres. ``up``: the support-plane normal in the
         cloud's frame (needed for upright mode, used by hemisphere mode)."""
+        return self.fit_many([cloud], up, config)[0]
+
+    def fit_many(
+        self,
+        clouds: list[np.ndarray],
+        up: np.ndarray | None = None,
+        config: FitConfig | None = None,
+    ) -> list[ShapeFit]:
+        """Fit several objects at once (same up direction): their starts share every step, which
+        on a CPU costs little more than one fit (each step is mostly dispatch overhead)."""
         cfg = config or self.config
-        if cfg is not self.config:
-            return replace_config(self, cfg).fit(cloud, up)
-        cloud = np.asarray(cloud, dtype=np.float64)
-        if cloud.ndim != 2 or cloud.shape[1] != 3:
-            raise ValueError(f"cloud must be (N, 3), got {cloud.shape}")
-        cloud = cloud[np.isfinite(cloud).all(1)]
-        if len(cloud) < 10:
-            raise ValueError(
-                f"cloud has {len(cloud)} finite points; need at least 10 to fit a shape"
-            )
         if cfg.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
         started = time.perf_counter()
-        rng = np.random.default_rng(cfg.seed)
-        centre = cloud.mean(0)
-        pts = cloud - centre
-        obs_all = torch.as_tensor(pts)
-        st, up_base = self._init_starts(pts, up, rng)
+        pts_list, centres = [], []
+        for cloud in clouds:
+            cloud = np.asarray(cloud, dtype=np.float64)
+            if cloud.ndim != 2 or cloud.shape[1] != 3:
+                raise ValueError(f"cloud must be (N, 3), got {cloud.shape}")
+            cloud = cloud[np.isfinite(cloud).all(1)]
+            if len(cloud) < 10:
+                raise ValueError(
+                    f"cloud has {len(cloud)} finite points; need at least 10 to fit a shape"
+                )
+            centres.append(cloud.mean(0))
+            pts_list.append(cloud - centres[-1])
+        fitter = self if cfg is self.config else replace_config(self, cfg)
+        model_rng = np.random.default_rng(
+            [cfg.seed, 1]
+        )  # the same model subsamples whatever the batch
         n = self.model.num_points
+        parts, obs_parts, owners = [], [], []
+        up_base = None
+        for b, pts in enumerate(pts_list):
+            rng = np.random.default_rng(cfg.seed)  # per object: a batched fit equals a single one
+            st_b, up_base = fitter._init_starts(pts, up, rng)
+            k = cfg.observed_points
+            pick = rng.choice(len(pts), k, replace=len(pts) < k) if len(pts) != k else np.arange(k)
+            parts.append(st_b)
+            obs_parts.append(torch.as_tensor(pts[pick])[None].expand(len(st_b.fixed), -1, -1))
+            owners.append(torch.full((len(st_b.fixed),), b, dtype=torch.long))
+        st = _Starts(
+            {key: torch.cat([p.params[key].detach() for p in parts]) for key in parts[0].params},
+            torch.cat([p.fixed for p in parts]),
+        )
+        for p_ in st.params.values():
+            p_.requires_grad_(True)
+        obs = torch.cat(obs_parts)  # (S_total, K, 3)
+        owner = torch.cat(owners)
 
-        def subsample(count: int, total: int) -> torch.Tensor:
-            return torch.as_tensor(rng.choice(total, min(count, total), replace=False))
+        def subsample(count: int) -> torch.Tensor:
+            return torch.as_tensor(model_rng.choice(n, min(count, n), replace=False))
 
-        obs_idx = subsample(cfg.observed_points, len(pts))
-        obs = obs_all[obs_idx]
-        # coarse stage: successive halving down to `survivors`
-        halvings = max(0, int(np.ceil(np.log2(max(1, cfg.num_starts / max(1, cfg.survivors))))))
+        def prune(loss: torch.Tensor, keep_per_object: int) -> None:
+            nonlocal obs, owner
+            keep = []
+            for b in range(len(pts_list)):
+                mine = torch.nonzero(owner == b).ravel()
+                keep.append(mine[torch.argsort(loss.detach()[mine])[:keep_per_object]])
+            idx = torch.cat(keep)
+            st.keep(idx)
+            obs, owner = obs[idx], owner[idx]
+
+        # coarse stage: successive halving down to `survivors` per object
+        starts = cfg.num_starts
+        halvings = max(0, int(np.ceil(np.log2(max(1, starts / max(1, cfg.survivors))))))
         prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
+        alive = starts
         for step in range(1, cfg.coarse_steps + 1):
-            idx = subsample(cfg.coarse_model_points, n)
-            loss = self._loss(st, obs, idx, up_base)
+            loss = fitter._loss(st, obs, subsample(cfg.coarse_model_points), up_base)
             loss.sum().backward()
             st.adam(cfg.lr)
             if step in prune_at:
-                keep = max(cfg.survivors, (len(loss) + 1) // 2)
-                st.keep(torch.argsort(loss.detach())[:keep])
-        if len(st.params["t"]) > cfg.survivors:
+                alive = max(cfg.survivors, (alive + 1) // 2)
+                prune(loss, alive)
+        if alive > cfg.survivors:
             with torch.no_grad():
-                loss = self._loss(st, obs, subsample(cfg.coarse_model_points, n), up_base)
-            st.keep(torch.argsort(loss)[: cfg.survivors])
+                loss = fitter._loss(st, obs, subsample(cfg.coarse_model_points), up_base)
+            prune(loss, cfg.survivors)
         # fine stage: more model points, smaller steps
         st.reset_moments()
         for _ in range(cfg.fine_steps):
-            idx = subsample(cfg.fine_model_points, n)
-            self._loss(st, obs, idx, up_base).sum().backward()
+            fitter._loss(st, obs, subsample(cfg.fine_model_points), up_base).sum().backward()
             st.adam(cfg.lr * 0.5)
-        # choose the survivor by the objective on all points
+        # per object, choose the survivor by the objective on all points
         with torch.no_grad():
-            full = self._points(st, torch.arange(n), up_base).numpy()  # (S, N, 3)
-            rot = self._rotation(st, up_base).numpy()
-        losses = []
-        for s_i in range(full.shape[0]):
-            d, _ = cKDTree(full[s_i]).query(pts)
-            z = st.params["z"][s_i].detach().numpy()
-            losses.append(
-                float(
-                    np.mean(d**2)
-                    + cfg.size_weight * np.max((full[s_i] ** 2).sum(1))
-                    + cfg.latent_prior * np.mean(z**2)
+            full = fitter._points(st, torch.arange(n), up_base).numpy()  # (S, N, 3)
+            rot = fitter._rotation(st, up_base).numpy()
+        z_all = st.params["z"].detach()
+        results = []
+        for b, pts in enumerate(pts_list):
+            mine = torch.nonzero(owner == b).ravel().tolist()
+            scored = []
+            for s_i in mine:
+                d, _ = cKDTree(full[s_i]).query(pts)
+                z = z_all[s_i].numpy()
+                scored.append(
+                    (
+                        float(
+                            np.mean(d**2)
+                            + cfg.size_weight * np.max((full[s_i] ** 2).sum(1))
+                            + cfg.latent_prior * np.mean(z**2)
+                        ),
+                        s_i,
+                        float(d.mean()),
+                    )
+                )
+            loss_b, best, mean_d = min(scored)
+            pose = np.eye(4)
+            pose[:3, :3] = rot[best]
+            pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]
+            completed = full[best] + centres[b]
+            results.append(
+                ShapeFit(
+                    pose=pose,
+                    scale=st.params["scale"][best].detach().numpy().copy(),
+                    latent=(z_all[best] * self._std).numpy().copy(),
+                    loss=loss_b,
+                    observed_chamfer_m=mean_d,
+                    completed=completed,
+                    vertices=completed[: self.model.num_vertices],
+                    faces=self.model.faces,
+                    seconds=(time.perf_counter() - started) / len(pts_list),
+                    model_name=self.model.category,
+                    mode=cfg.mode,
                 )
             )
-        best = int(np.argmin(losses))
-        d, _ = cKDTree(full[best]).query(pts)
-        pose = np.eye(4)
-        pose[:3, :3] = rot[best]
-        pose[:3, 3] = st.params["t"][best].detach().numpy() + centre
-        completed = full[best] + centre
-        return ShapeFit(
-            pose=pose,
-            scale=st.params["scale"][best].detach().numpy().copy(),
-            latent=(st.params["z"][best].detach() * self._std).numpy().copy(),
-            loss=losses[best],
-            observed_chamfer_m=float(d.mean()),
-            completed=completed,
-            vertices=completed[: self.model.num_vertices],
-            faces=self.model.faces,
-            seconds=time.perf_counter() - started,
-            model_name=self.model.category,
-            mode=cfg.mode,
-        )
+        return results
 
 
 def replace_config(fitter: ShapeFitter, config: FitConfig) -> ShapeFitter:

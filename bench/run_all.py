@@ -1,0 +1,29 @@
+"""Run every benchmark in turn (``make bench``); each writes its section of docs/BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ORDER = ["cpd.py", "learn.py", "shape_fit.py", "perception.py", "grasp_transfer.py", "service.py"]
+
+
+def main() -> int:
+    failed = []
+    for name in ORDER:
+        t0 = time.perf_counter()
+        print(f"== {name}", flush=True)
+        rc = subprocess.call([sys.executable, str(HERE / name)])
+        print(f"== {name}: exit {rc} in {time.perf_counter() - t0:.0f} s", flush=True)
+        if rc:
+            failed.append(name)
+    if failed:
+        print("failed:", ", ".join(failed))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

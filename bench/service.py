@@ -1,0 +1,160 @@
+"""Service benchmark: end-to-end POST /predict on the real 640x480 frames with every object
+fitted and grasped (per-stage times), a soak with concurrent clients, and the server's resident
+memory as requests accumulate. The in-run baseline is GET /healthz on the same server.
+
+    python bench/service.py [--repeats 3] [--clients 4] [--soak-s 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.report import SHARED_DATA, machine, table, write_section
+from tests.live_server import live_server
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def server_pid(port: int) -> int:
+    import subprocess
+
+    out = subprocess.run(
+        ["pgrep", "-f", f"warpgrasp serve --host 127.0.0.1 --port {port}"],
+        capture_output=True,
+        text=True,
+    )
+    return int(out.stdout.split()[0])
+
+
+def payload(folder: Path) -> dict:
+    return {
+        "files": {
+            "color": ("color.png", (folder / "color.png").read_bytes(), "image/png"),
+            "depth": ("depth.png", (folder / "depth.png").read_bytes(), "image/png"),
+        },
+        "data": {"camera": (folder / "camera.json").read_text()},
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--soak-s", type=float, default=60.0)
+    args = ap.parse_args()
+    frames = [SHARED_DATA / "frames" / n for n in ("tabletop_00", "tabletop_04", "tabletop_07")]
+    frames = [f for f in frames if f.exists()]
+    if not frames:
+        sys.exit("needs ../shared/data/frames")
+    with live_server({"WARPGRASP_WORKERS": "1", "WARPGRASP_QUEUE_SIZE": "2"}, timeout=120) as url:
+        pid = server_pid(int(url.rsplit(":", 1)[1]))
+        rss = [("after start", rss_mb(pid))]
+        t0 = time.perf_counter()
+        for _ in range(20):
+            httpx.get(f"{url}/healthz")
+        health_ms = (time.perf_counter() - t0) / 20 * 1000
+        rows, requests = [], 0
+        for folder in frames:
+            lat, stages, objs, grasps = [], [], 0, 0
+            for _ in range(args.repeats):
+                t1 = time.perf_counter()
+                r = httpx.post(f"{url}/predict", **payload(folder), timeout=300)
+                lat.append(time.perf_counter() - t1)
+                requests += 1
+                res = r.json()
+                stages.append(res["timings_ms"])
+                objs = len(res["objects"])
+                grasps = sum(1 for o in res["objects"] if o["grasps"])
+            st = {k: np.median([s[k] for s in stages]) / 1000 for k in stages[0]}
+            rows.append(
+                [
+                    folder.name,
+                    objs,
+                    grasps,
+                    f"{np.median(lat):.2f}",
+                    f"{st.get('perception_ms', 0):.2f}",
+                    f"{st.get('shape_ms', 0):.2f}",
+                    f"{st.get('grasp_ms', 0):.2f}",
+                ]
+            )
+            print(rows[-1], flush=True)
+        rss.append((f"after {requests} requests", rss_mb(pid)))
+        codes: dict[int, int] = {}
+        lock = threading.Lock()
+        stop = time.monotonic() + args.soak_s
+
+        def client(i: int) -> None:
+            nonlocal requests
+            while time.monotonic() < stop:
+                try:
+                    code = httpx.post(
+                        f"{url}/predict", **payload(frames[i % len(frames)]), timeout=300
+                    ).status_code
+                except httpx.HTTPError:
+                    code = -1
+                with lock:
+                    codes[code] = codes.get(code, 0) + 1
+                    requests += 1
+                if code == 503:
+                    time.sleep(0.5)
+
+        t2 = time.perf_counter()
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(args.clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        soak_s = time.perf_counter() - t2
+        rss.append((f"after {requests} requests (soak)", rss_mb(pid)))
+    text = table(
+        [
+            "frame",
+            "objects",
+            "objects with grasps",
+            "POST /predict s (median)",
+            "perception s",
+            "shape s",
+            "grasps s",
+        ],
+        rows,
+    )
+    soak = (
+        f"{args.clients} clients for {soak_s:.0f} s: status codes {json.dumps(codes)}; "
+        f"{codes.get(200, 0) / soak_s:.2f} successful frames/s"
+    )
+    mem = ", ".join(f"{k}: {v:.0f} MiB" for k, v in rss)
+    print(text, soak, mem, sep="\n")
+    write_section(
+        "service",
+        f"""## Service end to end (`bench/service.py`)
+
+Machine: {machine()}.
+A real `warpgrasp serve` (1 worker, queue 2) on 127.0.0.1, embedded default, the real frames
+posted {args.repeats} times each; every object is named, fitted and grasped. Baseline in the same
+run: `GET /healthz` takes {health_ms:.1f} ms. Targets: median at most 3 s per frame; no errors but
+503s under 4 concurrent clients; resident memory under 2.5 GiB.
+
+{text}
+
+Soak: {soak}. Resident memory: {mem}.
+""",
+    )
+
+
+if __name__ == "__main__":
+    main()
