@@ -73,7 +73,7 @@ def test_demonstration_files_round_trip_and_bad_ones(tmp_path: Path) -> None:
 
 
 def test_every_bundled_category_has_demonstrations() -> None:
-    for cat in ("mug", "cup", "bowl", "bottle", "box", "plate", "can"):
+    for cat in ("mug", "cup", "bowl", "bottle", "box", "plate", "can", "open_box"):
         demos = load_bundled(cat)
         assert demos, cat
         if cat in ("cup", "bowl", "bottle", "can", "plate"):

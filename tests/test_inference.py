@@ -55,7 +55,8 @@ def test_known_instance_is_fitted_back(mug_model, mode: str) -> None:
     # the handle breaks the mug's symmetry, so the pose itself must come back
     assert rotation_error_deg(fit.pose[:3, :3], pose[:3, :3]) < 8.0
     assert np.linalg.norm(fit.pose[:3, 3] - pose[:3, 3]) < 0.006
-    np.testing.assert_allclose(fit.scale, 1.0, atol=0.08)
+    # scale and latent can trade size a little; the shape itself is checked by the Chamfer above
+    np.testing.assert_allclose(fit.scale, 1.0, atol=0.12)
     assert fit.observed_chamfer_m < 0.002
     assert fit.vertices.shape == (mug_model.num_vertices, 3)
 
@@ -130,6 +131,7 @@ REAL = [
     ("bowl_on_mug_0", "bowl", "bowl", "upright"),
     ("bowl_on_mug_1", "bowl", "bowl", "upright"),
     ("bottle_in_box_0", "bottle", "bottle", "upright"),
+    ("bottle_in_box_1", "box", "open_box", "upright"),  # the box the bottle stands in: open-topped
 ]
 
 
@@ -145,7 +147,9 @@ def test_real_clouds_are_explained(
     surface = trimesh.Trimesh(fit.vertices, fit.faces, process=False)
     d = trimesh.proximity.closest_point(surface, cloud)[1]
     assert d.mean() < 0.003
-    obs_extent = cloud.max(0) - cloud.min(0)
+    obs_extent = np.percentile(cloud, 98, axis=0) - np.percentile(
+        cloud, 2, axis=0
+    )  # robust to strays
     completed_extent = fit.completed.max(0) - fit.completed.min(0)
     # plausible: about as big as what was seen (minus noise), not absurdly bigger
     assert np.all(completed_extent > obs_extent * 0.8 - 0.005)

@@ -35,6 +35,10 @@ SYNONYMS = {
     "cardboard": "box",
     "cardboard box": "box",
     "carton": "box",
+    "open box": "open_box",
+    "tray": "open_box",
+    "bin": "open_box",
+    "container": "open_box",
 }
 
 

@@ -250,6 +250,32 @@ def box(rng: np.random.Generator) -> trimesh.Trimesh:
     return mesh
 
 
+def open_box(rng: np.random.Generator) -> trimesh.Trimesh:
+    """An open-topped box or tray (a container things stand in): 12-35 cm footprint, 5-15 cm
+    tall, walls 3-8 mm thick, centred at half height."""
+    lx, ly = np.sort(rng.uniform(0.12, 0.35, size=2))[::-1]
+    height = rng.uniform(0.05, 0.15)
+    t = rng.uniform(0.003, 0.008)
+    parts = [((lx, ly, t), (0.0, 0.0, t / 2))]  # floor
+    for sx in (-1, 1):
+        parts.append(((t, ly, height), (sx * (lx - t) / 2, 0.0, height / 2)))
+    for sy in (-1, 1):
+        parts.append(((lx - 2 * t, t, height), (0.0, sy * (ly - t) / 2, height / 2)))
+    walls = []
+    for extents, centre in parts:
+        wall = trimesh.creation.box(extents=extents)
+        verts, faces = trimesh.remesh.subdivide_to_size(
+            wall.vertices, wall.faces, max_edge=0.03, max_iter=8
+        )
+        wall = trimesh.Trimesh(verts, faces)
+        wall.apply_translation(centre)
+        walls.append(wall)
+    mesh = trimesh.util.concatenate(walls)
+    assert isinstance(mesh, trimesh.Trimesh)
+    mesh.merge_vertices()
+    return _centre_height(mesh)
+
+
 # Real-world size ranges (metres) of each generator, upright: height, and the larger horizontal
 # extent (handles included). The bundled models carry them as size priors for naming objects.
 SIZE_PRIORS: dict[str, dict[str, tuple[float, float]]] = {
@@ -260,6 +286,7 @@ SIZE_PRIORS: dict[str, dict[str, tuple[float, float]]] = {
     "bottle": {"height": (0.15, 0.30), "width": (0.05, 0.09)},
     "can": {"height": (0.07, 0.16), "width": (0.053, 0.10)},
     "box": {"height": (0.04, 0.25), "width": (0.05, 0.25)},
+    "open_box": {"height": (0.05, 0.15), "width": (0.12, 0.35)},
 }
 
 GENERATORS: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
@@ -270,6 +297,7 @@ GENERATORS: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
     "bottle": bottle,
     "can": can,
     "box": box,
+    "open_box": open_box,
 }
 
 # Seed ranges: the bundled models learn from seeds [0, TRAIN_SEEDS); tests and benchmarks draw

@@ -69,6 +69,12 @@ def demo_poses(category: str, points: np.ndarray) -> dict[str, np.ndarray]:
         poses["rim"] = _frame(
             approach, np.array([1.0, 0.0, 0.0]), np.array([-r_rim + 0.008, 0.0, top - 0.006])
         )
+    if category == "open_box":
+        # by a long wall, fingers across it, from above
+        wall_y = float(hi[1])
+        poses["wall"] = _frame(
+            down, np.array([0.0, 1.0, 0.0]), np.array([0.0, wall_y - 0.004, top - 0.012])
+        )
     if category == "box":
         short = int(np.argmin((hi - lo)[:2]))
         closing = np.eye(3)[short]
