@@ -10,7 +10,7 @@ import numpy as np
 
 from ..models.grasping.collision import below_plane, colliding_points
 from ..models.grasping.demonstration import Demonstration, transfer
-from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, points_in_box
+from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, grasp_frame, points_in_box
 from .shape import ShapedObject, plane_frame_extents
 
 
@@ -32,16 +32,6 @@ class GraspConfig:
     )
 
 
-def _frame(approach: np.ndarray, closing: np.ndarray, tcp: np.ndarray) -> np.ndarray:
-    z = approach / np.linalg.norm(approach)
-    x = closing - (closing @ z) * z
-    x /= np.linalg.norm(x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    pose[:3, 3] = tcp
-    return pose
-
-
 def geometric_grasps(
     points: np.ndarray, up: np.ndarray, gripper: Gripper, margin: float = 0.01
 ) -> list[Candidate]:
@@ -57,13 +47,15 @@ def geometric_grasps(
             continue
         depth = min(gripper.pad_depth_m / 2 + 0.01, ext[2] * 0.6)
         out.append(
-            Candidate(_frame(-rot[:, 2], rot[:, axis], top - rot[:, 2] * depth), width, "geometric")
+            Candidate(
+                grasp_frame(-rot[:, 2], rot[:, axis], top - rot[:, 2] * depth), width, "geometric"
+            )
         )
         other = 1 - axis
         for sign in (1.0, -1.0):  # from the side, along the other horizontal axis
             mid = centre + rot[:, other] * sign * max(0.0, ext[other] / 2 - gripper.pad_depth_m / 2)
             out.append(
-                Candidate(_frame(-sign * rot[:, other], rot[:, axis], mid), width, "geometric")
+                Candidate(grasp_frame(-sign * rot[:, other], rot[:, axis], mid), width, "geometric")
             )
     return out
 

@@ -122,6 +122,19 @@ FRANKA_HAND = Gripper(
 GRIPPERS = {g.name: g for g in (ROBOTIQ_2F85, FRANKA_HAND)}
 
 
+def grasp_frame(approach: np.ndarray, closing: np.ndarray, tcp: np.ndarray) -> np.ndarray:
+    """A grasp pose (4, 4) from the approach (+z) and closing (+x) directions and the TCP;
+    the closing direction is made orthogonal to the approach."""
+    z = np.asarray(approach, dtype=np.float64)
+    z = z / np.linalg.norm(z)
+    x = np.asarray(closing, dtype=np.float64) - (np.asarray(closing) @ z) * z
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    pose[:3, 3] = tcp
+    return pose
+
+
 def points_in_box(points: np.ndarray, pose: np.ndarray, box: Box) -> np.ndarray:
     """Which points (P, 3) lie inside ``box`` of a gripper at ``pose`` (grasp -> cloud frame)."""
     local = (points - pose[:3, 3]) @ pose[:3, :3]  # into the grasp frame

@@ -12,24 +12,13 @@ from pathlib import Path
 import numpy as np
 
 from ..grasping.demonstration import Demonstration, DemonstrationError, make_demonstration
-from ..grasping.gripper import ROBOTIQ_2F85, Gripper
+from ..grasping.gripper import ROBOTIQ_2F85, Gripper, grasp_frame
 from ..shape.model import ShapeModel
 from ..shape.rotations import axis_angle
 
 DEMO_DIR = Path(__file__).resolve().parent / "demos"
 SYMMETRIC = {"cup", "bowl", "plate", "bottle", "can"}
 YAW_COPIES = 8
-
-
-def _frame(approach: np.ndarray, closing: np.ndarray, tcp: np.ndarray) -> np.ndarray:
-    """Grasp pose from approach (+z) and closing (+x) directions and the TCP position."""
-    z = approach / np.linalg.norm(approach)
-    x = closing - (closing @ z) * z
-    x /= np.linalg.norm(x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    pose[:3, 3] = tcp
-    return pose
 
 
 def demo_poses(category: str, points: np.ndarray) -> dict[str, np.ndarray]:
@@ -45,42 +34,46 @@ def demo_poses(category: str, points: np.ndarray) -> dict[str, np.ndarray]:
         # by the rim, on the side away from a handle (-x), fingers across the wall
         ring = near_top & (points[:, 0] < 0)
         r_rim = float(np.percentile(radial[ring], 60)) if ring.any() else float(-lo[0])
-        poses["rim"] = _frame(down, np.array([1.0, 0.0, 0.0]), np.array([-r_rim, 0.0, top - 0.012]))
+        poses["rim"] = grasp_frame(
+            down, np.array([1.0, 0.0, 0.0]), np.array([-r_rim, 0.0, top - 0.012])
+        )
     if category == "mug":
         body_r = float(np.percentile(radial[points[:, 0] < 0], 90))
         handle = points[points[:, 0] > body_r + 0.006]
         if len(handle) > 20:
             z_mid = float(np.median(handle[:, 2]))
             x_out = float(np.percentile(handle[:, 0], 90))
-            poses["handle"] = _frame(
+            poses["handle"] = grasp_frame(
                 np.array([-1.0, 0.0, 0.0]),
                 np.array([0.0, 1.0, 0.0]),
                 np.array([x_out - 0.008, 0.0, z_mid]),
             )
     if category in ("cup", "bottle", "can"):
         z = bottom + (0.55 if category != "bottle" else 0.35) * height
-        poses["side"] = _frame(
+        poses["side"] = grasp_frame(
             np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, z])
         )
     if category == "plate":
         ring = points[:, 2] > top - 0.3 * height
         r_rim = float(np.percentile(radial[ring], 90))
         approach = np.array([0.5, 0.0, -0.866])  # tilted 30° outwards: fingers clear the table
-        poses["rim"] = _frame(
+        poses["rim"] = grasp_frame(
             approach, np.array([1.0, 0.0, 0.0]), np.array([-r_rim + 0.008, 0.0, top - 0.006])
         )
     if category == "open_box":
         # by a long wall, fingers across it, from above
         wall_y = float(hi[1])
-        poses["wall"] = _frame(
+        poses["wall"] = grasp_frame(
             down, np.array([0.0, 1.0, 0.0]), np.array([0.0, wall_y - 0.004, top - 0.012])
         )
     if category == "box":
         short = int(np.argmin((hi - lo)[:2]))
         closing = np.eye(3)[short]
-        poses["top_across_short_side"] = _frame(down, closing, np.array([0.0, 0.0, top - 0.015]))
+        poses["top_across_short_side"] = grasp_frame(
+            down, closing, np.array([0.0, 0.0, top - 0.015])
+        )
         long_ax = 1 - short
-        poses["side_across_short_side"] = _frame(
+        poses["side_across_short_side"] = grasp_frame(
             -np.eye(3)[long_ax],
             closing,
             np.array([0.0, 0.0, 0.0]) + np.eye(3)[long_ax] * (hi[long_ax] - 0.015),
