@@ -88,7 +88,7 @@ class Perception:
         pts, _ = backproject(
             np.where(depth <= self.tabletop_config.max_depth_m, depth, 0.0), frame.camera
         )
-        return find_support_plane(pts, self.tabletop_config)[0] if len(pts) else None
+        return find_support_plane(pts, self.tabletop_config) if len(pts) else None
 
     def _off_table(self, frame: RGBDFrame, plane: SupportPlane | None) -> np.ndarray:
         """Pixels that are not the support plane (so a box mask keeps the object, not the table)."""

@@ -63,11 +63,9 @@ def _plane_frame(normal: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(normal, e1)])
 
 
-def find_support_plane(
-    points: np.ndarray, config: TabletopConfig
-) -> tuple[SupportPlane | None, np.ndarray]:
+def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPlane | None:
     """RANSAC (open3d) for the table: of the few largest planes that face the camera, the nearest
-    one with a fair share of the points. Returns the plane and a per-point inlier mask."""
+    one with a fair share of the points; None when there is none."""
     import open3d as o3d
 
     centres, _ = voxel_downsample(points, config.plane_voxel_m)
@@ -94,9 +92,8 @@ def find_support_plane(
                 best = (score, SupportPlane(n, float(d), len(inl)), members)
         remaining = np.delete(remaining, inl)
     if best is None:
-        return None, np.zeros(len(points), dtype=bool)
-    plane = _refine_plane(best[1], centres, config.plane_threshold_m)
-    return plane, np.abs(plane.height(points)) <= config.plane_threshold_m
+        return None
+    return _refine_plane(best[1], centres, config.plane_threshold_m)
 
 
 def _refine_plane(
@@ -183,7 +180,7 @@ def segment_tabletop(
     depth = np.where(depth <= config.max_depth_m, depth, 0.0)
     pts, pix = backproject(depth, frame.camera)
     labels = np.full(h * w, -1, dtype=np.int32)
-    plane, _ = find_support_plane(pts, config) if len(pts) else (None, None)
+    plane = find_support_plane(pts, config) if len(pts) else None
     if plane is None:
         return TabletopSegmentation(None, labels.reshape(h, w), [])
     height = plane.height(pts)

@@ -192,7 +192,8 @@ class ShapeFitter:
     def _loss(
         self, st: _Starts, obs: torch.Tensor, idx: torch.Tensor, up_base: torch.Tensor | None
     ) -> torch.Tensor:
-        """Per-start objective (S,) on the observed points obs (K, 3) and model indices idx."""
+        """Per-start objective (S,) on the observed points obs — (K, 3) shared, or (S, K, 3) one
+        set per start as in ``fit_many`` — and the model point indices idx."""
         x = self._points(st, idx, up_base)  # (S, M, 3)
         obs = obs if obs.dim() == 3 else obs[None].expand(x.shape[0], -1, -1)  # (S, K, 3)
         with torch.no_grad():  # nearest model point per observed point; no gradient needed
