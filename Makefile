@@ -9,11 +9,11 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 # The PyTorch build checked on the project's machines; override for another platform or CUDA.
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
-EXTRAS ?= dev,hf
+EXTRAS ?= dev,hf,realsense,sim
 DEPS_HASH := $(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
 STAMP := $(VENV)/.installed-$(EXTRAS)-$(DEPS_HASH)
 
-.PHONY: serve test lint format typecheck unit install system-deps zoo bench clean
+.PHONY: serve test lint format typecheck unit install system-deps test-deps zoo bench clean
 
 serve: install
 	$(VENV)/bin/warpgrasp serve --host $(HOST) --port $(PORT)
@@ -28,6 +28,16 @@ system-deps:
 	  echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; \
+	fi
+
+# The viewer tests render pages in headless Chromium (Debian's package); without it they skip
+# and say why, so a machine without root still runs everything else.
+test-deps:
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  echo "installing Debian package chromium (viewer tests)"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  ( $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium ) \
+	    || echo "could not install chromium: the viewer's browser tests will skip"; \
 	fi
 
 $(STAMP): pyproject.toml Makefile
@@ -49,7 +59,7 @@ format: install
 typecheck: install
 	$(VENV)/bin/mypy
 
-unit: install
+unit: install test-deps
 	$(VENV)/bin/pytest
 
 # Rebuild the bundled category models from procedural meshes (deterministic).

@@ -164,7 +164,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         settings = Settings.from_env()
     except (FrameError, SettingsError) as exc:
         raise CLIError(str(exc)) from None
-    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None
+    classes = _class_list(args.classes)
     pipeline = build_pipeline(
         settings, {n: load_model(n) for n in available()}, settings.resolved_device()
     )
@@ -253,6 +253,151 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(
         f"wrote {path}: {demo.category}, {len(demo.canonical_indices)} held points, "
         f"width {demo.width_m * 1000:.0f} mm, self-error {demo.metadata['self_error_mm']} mm"
+    )
+    return 0
+
+
+def _class_list(text: str | None) -> list[str] | None:
+    return [c.strip() for c in text.split(",") if c.strip()] if text else None
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    import os
+
+    from tqdm import tqdm
+
+    from .pipelines.replay import Replay, ReplayConfig, ReplayError, ReplaySummary
+
+    if args.workers < 1:
+        raise CLIError("--workers must be at least 1")
+    config = ReplayConfig(
+        classes=_class_list(args.classes),
+        max_objects=args.max_objects,
+        meshes=args.meshes,
+        views=not args.no_views,
+        workers=args.workers,
+        retry_errors=args.retry_errors,
+        seed=args.seed,
+    )
+    if args.server:
+        from .clients.sdk import Client
+
+        client = Client(
+            args.server, api_key=args.api_key or os.environ.get("WARPGRASP_API_KEY"), timeout=600
+        )
+
+        def remote(frame, opts):  # type: ignore[no-untyped-def]
+            return client.predict(frame, **opts.model_dump(exclude_none=True))
+
+        fns, source = [remote] * args.workers, f"server {args.server}"
+    else:
+        import torch
+
+        from .models.zoo import available, load_model
+        from .pipelines.factory import build_pipeline
+        from .settings import Settings, SettingsError
+
+        try:
+            settings = Settings.from_env()
+        except SettingsError as exc:
+            raise CLIError(str(exc)) from None
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // args.workers))
+        models = {n: load_model(n) for n in available()}
+        fns = [
+            build_pipeline(settings, models, settings.resolved_device()).predict
+            for _ in range(args.workers)
+        ]
+        source = "in-process"
+    bar = tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
+
+    def progress(n: int, total: int | None, summary: ReplaySummary) -> None:
+        if total is not None and bar.total != total:
+            bar.total = total
+        bar.set_postfix(ok=summary.ok, errors=summary.errors, skipped=summary.skipped)
+        bar.update(n - bar.n)
+
+    try:
+        summary = Replay(args.input, args.out, fns, config, source).run(progress)
+    except ReplayError as exc:
+        raise CLIError(str(exc)) from None
+    finally:
+        bar.close()
+    state = "interrupted" if summary.interrupted else "done"
+    print(
+        f"{state}: {summary.frames} frames processed ({summary.ok} ok, {summary.errors} errors), "
+        f"{summary.skipped} already recorded; {sum(summary.objects_per_label.values())} objects "
+        f"in all; results in {Path(args.out) / 'results.jsonl'}"
+    )
+    for f in summary.failures[:10]:
+        print(f"  failed {f['frame_id']}: {f['error']}", file=sys.stderr)
+    if summary.interrupted:
+        print("interrupted: run the same command again to resume", file=sys.stderr)
+        return 130
+    return 1 if summary.errors else 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .clients.realsense import RealSenseError, record
+
+    bar = tqdm(total=args.count, unit="frame", file=sys.stderr)
+    try:
+        saved = record(
+            args.out,
+            args.count,
+            args.bag,
+            width=args.width,
+            height=args.height,
+            fps=args.fps,
+            every=args.every,
+            serial=args.serial,
+            progress=lambda n, total: bar.update(n - bar.n),
+        )
+    except RealSenseError as exc:
+        raise CLIError(str(exc)) from None
+    finally:
+        bar.close()
+    print(
+        f"saved {len(saved)} frames in {args.out}" + (f", recording {args.bag}" if args.bag else "")
+    )
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .frames import FrameError, RGBDFrame
+    from .results import PredictResult
+    from .viewer import write_view
+
+    try:
+        data = json.loads(Path(args.result).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CLIError(f"{args.result}: not a readable result JSON ({exc})") from None
+    if isinstance(data, dict) and "result" in data and "status" in data:  # a replay line
+        if data["status"] != "ok":
+            raise CLIError(
+                f"{args.result}: frame {data.get('frame_id')} failed: {data.get('error')}"
+            )
+        data = data["result"]
+    try:
+        result = PredictResult.model_validate(data)
+        frame = RGBDFrame.load(args.frame)
+    except ValidationError as exc:
+        raise CLIError(
+            f"{args.result}: not a warpgrasp result ({exc.errors()[0]['msg']})"
+        ) from None
+    except FrameError as exc:
+        raise CLIError(str(exc)) from None
+    out = write_view(frame, result, args.out)
+    print(
+        f"wrote {out}"
+        + (
+            ""
+            if any(o.mask for o in result.objects)
+            else " (no masks in the result: boxes only; predict with --masks)"
+        )
     )
     return 0
 
@@ -357,6 +502,41 @@ def build_parser() -> argparse.ArgumentParser:
         )
     dsub.choices["rm"].add_argument("name")
     d.set_defaults(func=cmd_demo)
+
+    rp = sub.add_parser(
+        "replay", help="every frame of a folder of saved frames or a .bag/.db3 recording"
+    )
+    rp.add_argument("input", help="folder of saved-frame folders, one saved frame, or a recording")
+    rp.add_argument("--out", required=True, help="results.jsonl, summary.json, meshes, views")
+    rp.add_argument("--server", help="a warpgrasp server URL (else in-process)")
+    rp.add_argument("--api-key", help="for --server (default: WARPGRASP_API_KEY)")
+    rp.add_argument("--workers", type=int, default=1)
+    rp.add_argument("--classes", help="comma-separated names to look for")
+    rp.add_argument("--max-objects", type=int, default=None)
+    rp.add_argument("--meshes", choices=["glb", "ply", "none"], default="glb")
+    rp.add_argument("--no-views", action="store_true", help="no HTML views or index.html")
+    rp.add_argument("--retry-errors", action="store_true", help="redo frames that failed before")
+    rp.add_argument("--seed", type=int, default=0)
+    rp.set_defaults(func=cmd_replay)
+
+    rc = sub.add_parser("record", help="capture saved frames from a RealSense D435")
+    rc.add_argument("--out", required=True)
+    rc.add_argument("--count", type=int, default=1)
+    rc.add_argument(
+        "--bag", help="also record the stream to this file (.db3 with pyrealsense2 2.59)"
+    )
+    rc.add_argument("--width", type=int, default=640)
+    rc.add_argument("--height", type=int, default=480)
+    rc.add_argument("--fps", type=int, default=30)
+    rc.add_argument("--every", type=int, default=1, help="keep every N-th frame")
+    rc.add_argument("--serial", help="which camera, when several are connected")
+    rc.set_defaults(func=cmd_record)
+
+    v = sub.add_parser("view", help="an HTML view of a result: masks, meshes, grippers")
+    v.add_argument("result", help="a result JSON (warpgrasp predict --json) or a replay line")
+    v.add_argument("--frame", required=True, help="the saved frame it came from")
+    v.add_argument("--out", default="view.html")
+    v.set_defaults(func=cmd_view)
 
     m = sub.add_parser("models", help="list the category models available")
     m.add_argument("--json", action="store_true")

@@ -230,6 +230,14 @@ class RGBDFrame:
             frame_id=folder.name,
         )
 
+    @classmethod
+    def from_realsense(cls, frameset: Any, align: Any = None, frame_id: str = "") -> RGBDFrame:
+        """From a pyrealsense2 frameset, for your own capture loop: depth aligned to color, the
+        color intrinsics and the depth units of the device (``warpgrasp.clients.realsense``)."""
+        from .clients.realsense import frame_from_realsense
+
+        return frame_from_realsense(frameset, align, frame_id)
+
     def save(self, folder: str | Path) -> Path:
         """Write color.png, depth.png and camera.json (camera.json last: a folder with it is complete)."""
         folder = Path(folder)

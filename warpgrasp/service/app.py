@@ -21,7 +21,7 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import FastAPI, File, Form, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
 
@@ -29,12 +29,15 @@ from .. import __version__
 from ..frames import CameraIntrinsics, FrameError, RGBDFrame, decode_color, decode_depth
 from ..results import PredictOptions, PredictResult
 from ..settings import Settings
+from ..viewer import UPLOAD_PAGE
 from .limits import Admission, BodyLimitMiddleware
 from .metrics import Metrics
 
 log = logging.getLogger("warpgrasp.service")
 
-PUBLIC_PATHS = {"/healthz"}
+# No data behind these: the viewer's upload page and its bundled script load without a key
+# (a browser cannot send a bearer header for a page or a <script>); POST /viewer needs it.
+PUBLIC_GETS = {"/healthz", "/viewer", "/viewer/plotly.min.js"}
 
 
 class ServiceState:
@@ -114,7 +117,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
         t0 = time.perf_counter()
         key = state.settings.api_key
-        if key and request.url.path not in PUBLIC_PATHS:
+        public = request.method in ("GET", "HEAD") and request.url.path in PUBLIC_GETS
+        if key and not public:
             auth = request.headers.get("authorization", "")
             token = auth[7:] if auth.lower().startswith("bearer ") else ""
             if not hmac.compare_digest(token.encode(), key.encode()):
@@ -223,12 +227,28 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ] = None,
     ) -> Response:
         """Objects in one RGB-D frame, with meshes and poses. Form fields as in the README."""
+        outcome = await _run_predict(await color.read(), await depth.read(), camera, options)
+        if isinstance(outcome, Response):
+            return outcome
+        return Response(outcome[1].model_dump_json(), media_type="application/json")
+
+    async def _run_predict(
+        color: bytes,
+        depth: bytes,
+        camera: str,
+        options: str | None,
+        force: dict[str, Any] | None = None,
+    ) -> Response | tuple[RGBDFrame, PredictResult]:
+        """Validate, admit, run in the pool: the frame and its result, or the error response.
+        ``force`` overrides options (the viewer always wants masks and meshes)."""
         if not state.ready or state.pipeline is None or state.pool is None:
             return _error(
                 503, "the service is still loading its models", headers={"Retry-After": "2"}
             )
         try:
             opts = PredictOptions.model_validate_json(options) if options else PredictOptions()
+            if force:
+                opts = opts.model_copy(update=force)
         except ValidationError as exc:
             err = exc.errors()[0]
             where = ".".join(str(x) for x in err.get("loc", ()))
@@ -237,9 +257,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         try:
             cam = CameraIntrinsics.from_json(camera)
-            frame = RGBDFrame(
-                decode_color(await color.read()), decode_depth(await depth.read()), cam
-            )
+            frame = RGBDFrame(decode_color(color), decode_depth(depth), cam)
         except FrameError as exc:
             return _error(422, str(exc), exc.field.split(".")[0])
         if not state.admission.try_enter():
@@ -272,7 +290,51 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             state.metrics.stage.labels(name.removesuffix("_ms")).observe(ms / 1000)
         for obj in result.objects:
             state.metrics.objects.labels(obj.label).inc()
-        return Response(result.model_dump_json(), media_type="application/json")
+        return frame, result
+
+    @app.get("/viewer", tags=["viewer"], response_class=HTMLResponse)
+    def viewer_form() -> HTMLResponse:
+        """A page where a person uploads a frame and sees the answer drawn."""
+        return HTMLResponse(UPLOAD_PAGE)
+
+    @app.get("/viewer/plotly.min.js", tags=["viewer"], include_in_schema=False)
+    def viewer_js() -> Response:
+        from plotly.offline import get_plotlyjs
+
+        return Response(
+            get_plotlyjs(),
+            media_type="text/javascript",
+            headers={"Cache-Control": "public, max-age=86400"},
+        )
+
+    @app.post("/viewer", tags=["viewer"], response_class=HTMLResponse)
+    async def viewer(
+        color: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")],
+        depth: Annotated[UploadFile, File(description="16-bit PNG aligned to color")],
+        camera: Annotated[UploadFile, File(description="camera.json")],
+        options: Annotated[str | None, Form(description="JSON options, as for /predict")] = None,
+    ) -> Response:
+        """The prediction for one frame as the HTML view (masks, boxes, meshes, grippers)."""
+        from ..viewer import render_html
+
+        try:
+            camera_text = (await camera.read()).decode()
+        except UnicodeDecodeError:
+            return _error(422, "camera: camera.json must be UTF-8 JSON text", "camera")
+        outcome = await _run_predict(
+            await color.read(),
+            await depth.read(),
+            camera_text,
+            options,
+            force={"include_mask": True, "include_mesh": True, "mesh_format": "json"},
+        )
+        if isinstance(outcome, Response):
+            return outcome
+        frame, result = outcome
+        page = await asyncio.get_running_loop().run_in_executor(
+            None, lambda: render_html(frame, result, "/viewer/plotly.min.js")
+        )
+        return HTMLResponse(page)
 
     def _demo_json(d: Any) -> dict[str, Any]:
         return {
