@@ -8,7 +8,15 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["cpd.py", "learn.py", "shape_fit.py", "perception.py", "grasp_transfer.py", "service.py"]
+ORDER = [
+    "cpd.py",
+    "learn.py",
+    "shape_fit.py",
+    "perception.py",
+    "grasp_transfer.py",
+    "grasp_success.py",
+    "service.py",
+]
 
 
 def main() -> int:

@@ -166,3 +166,37 @@ def test_fallback_gives_antipodal_grasps_on_a_box_cloud() -> None:
     near = (np.abs(local[:, 1]) < 0.01) & (np.abs(local[:, 2]) < 0.015)
     assert local[near, 0].min() < -0.02 and local[near, 0].max() > 0.02
     assert len(held_points(pts, top.pose, ROBOTIQ_2F85)) > 20
+
+
+def test_when_every_transferred_grasp_is_blocked_the_fallback_still_grasps() -> None:
+    model = load_model("cup")
+    _, pts = _table_scene_object("cup")
+    fit = fit_shape(model, pts, up=np.array([0.0, 0.0, 1.0]), mode="upright")
+    obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "cup", fit)
+    # a demonstration whose transfer always approaches from below the table: never feasible
+    demo = load_bundled("cup")[0]
+    flip = np.diag([1.0, -1.0, -1.0])  # the same held points, the gripper turned over
+    flipped = Demonstration(
+        **{**demo.__dict__, "name": "cup.from_below", "points_gripper": demo.points_gripper @ flip}
+    )
+    stage = GraspStage({"cup": [flipped]})
+    assert all(c.source == "cup.from_below" for c in stage.candidates(obj, np.array([0, 0, 1.0])))
+    got = stage.grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
+    assert got and all(g.source == "geometric" for g in got)
+
+
+def test_a_grasp_into_the_table_backs_off_until_the_fingertips_clear_it() -> None:
+    up = np.array([0.0, 0.0, 1.0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # straight down onto the rim
+    pose[:3, 3] = [0.1, 0.0, 0.012]  # pads centred 12 mm up: the tips would dig in 5.5 mm
+    from warpgrasp.pipelines.grasp import Candidate
+
+    stage = GraspStage({})
+    assert below_plane(pose, ROBOTIQ_2F85, 0.03, up, 0.0)
+    lifted = stage._lifted_off_table(Candidate(pose, 0.03, "plate.rim"), up, 0.0)
+    assert lifted is not None and not below_plane(lifted.pose, ROBOTIQ_2F85, 0.03, up, 0.0)
+    assert 5 < lifted.parts["lifted_mm"] < 12 and lifted.pose[2, 3] > pose[2, 3]
+    deep = pose.copy()
+    deep[2, 3] = -0.02  # would need more than half the pad to back off: rejected
+    assert stage._lifted_off_table(Candidate(deep, 0.03, "plate.rim"), up, 0.0) is None

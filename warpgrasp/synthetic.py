@@ -51,6 +51,33 @@ def look_at(
     return pose
 
 
+OTHER_SHAPES = ("ball", "capsule", "wedge")  # not bundled categories: the unknown-object path
+
+
+def make_object(name: str, seed: int) -> trimesh.Trimesh:
+    """A mesh (metres, z up, resting on z = 0 in a stable pose) of a bundled category, or of
+    one of OTHER_SHAPES: a ball, a capsule lying on its side, a triangular prism on a face."""
+    if name not in OTHER_SHAPES:
+        return procedural.generate(name, seed)
+    rng = np.random.default_rng(seed)
+    if name == "ball":
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=rng.uniform(0.025, 0.04))
+    elif name == "capsule":
+        mesh = trimesh.creation.capsule(
+            height=rng.uniform(0.05, 0.1), radius=rng.uniform(0.015, 0.025)
+        )
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    else:
+        w, h, length = rng.uniform(0.04, 0.07), rng.uniform(0.03, 0.06), rng.uniform(0.06, 0.12)
+        section = np.array([[-w / 2, 0.0], [w / 2, 0.0], [0.0, h]])
+        mesh = trimesh.creation.extrude_triangulation(section, np.array([[0, 1, 2]]), length)
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        mesh.fix_normals()
+    centre = mesh.bounds.mean(0)
+    mesh.apply_translation([-centre[0], -centre[1], -mesh.bounds[0, 2]])
+    return mesh
+
+
 def place_objects(
     categories: list[str],
     rng: np.random.Generator,
@@ -62,7 +89,7 @@ def place_objects(
     placed: list[SceneObject] = []
     footprints: list[tuple[np.ndarray, float]] = []
     for i, cat in enumerate(categories):
-        mesh = procedural.generate(cat, seed_base + int(rng.integers(0, 10_000)))
+        mesh = make_object(cat, seed_base + int(rng.integers(0, 10_000)))
         radius = float(np.linalg.norm(mesh.extents[:2]) / 2)
         for _ in range(200):
             xy = rng.uniform(-area / 2, area / 2, size=2)

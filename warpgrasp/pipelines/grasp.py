@@ -10,7 +10,13 @@ import numpy as np
 
 from ..models.grasping.collision import below_plane, colliding_points
 from ..models.grasping.demonstration import Demonstration, transfer
-from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, grasp_frame, points_in_box
+from ..models.grasping.gripper import (
+    ROBOTIQ_2F85,
+    Gripper,
+    box_corners,
+    grasp_frame,
+    points_in_box,
+)
 from .shape import ShapedObject, plane_frame_extents
 
 
@@ -120,20 +126,65 @@ class GraspStage:
         frame), other objects included; the object's own completed shape is checked too."""
         own = obj.fit.completed if obj.fit is not None else obj.cloud.points
         obstacles = np.vstack([scene_points, own])
+        cands = self.candidates(obj, up)
+        kept = self._feasible(cands, obj, obstacles, up, offset, view_dir)
+        if not kept and not any(c.source == "geometric" for c in cands):
+            # every transferred grasp is blocked here (a neighbour, the table): the object is
+            # still graspable, so try the model-free ones before giving up
+            geo = geometric_grasps(
+                obj.cloud.points, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
+            )
+            kept = self._feasible(geo, obj, obstacles, up, offset, view_dir)
+        kept.sort(key=lambda c: -c.score)
+        return kept[: self.config.max_grasps]
+
+    def _feasible(
+        self,
+        cands: list[Candidate],
+        obj: ShapedObject,
+        obstacles: np.ndarray,
+        up: np.ndarray | None,
+        offset: float | None,
+        view_dir: np.ndarray | None,
+    ) -> list[Candidate]:
+        """The candidates that keep off the table and the obstacles, scored."""
         kept = []
-        for c in self.candidates(obj, up):
+        for cand in cands:
+            c: Candidate | None = cand
             if up is not None and offset is not None:
-                if c.pose[:3, 2] @ up > 0.2:  # approaching from below the table
+                if cand.pose[:3, 2] @ up > 0.2:  # approaching from below the table
                     continue
-                if below_plane(c.pose, self.gripper, c.width_m, up, offset):
-                    continue
+                if below_plane(cand.pose, self.gripper, cand.width_m, up, offset):
+                    c = self._lifted_off_table(cand, up, offset)
+            if c is None:
+                continue
             hits = colliding_points(c.pose, self.gripper, c.width_m, obstacles)
             if hits > self.config.collision_points:
                 continue
             self._score(c, obj, up, view_dir, hits)
             kept.append(c)
-        kept.sort(key=lambda c: -c.score)
-        return kept[: self.config.max_grasps]
+        return kept
+
+    def _lifted_off_table(
+        self, c: Candidate, up: np.ndarray, offset: float, clearance: float = 0.004
+    ) -> Candidate | None:
+        """A grasp from above whose fingertips would dig into the table (a plate's rim, a low
+        box) backs off along its approach until they clear it, as long as the pads keep at
+        least half their depth on the object; None when that is not enough."""
+        down = float(-c.pose[:3, 2] @ up)  # how much the approach points at the table
+        if down < 0.5:
+            return None
+        lowest = min(
+            float((box_corners(c.pose, b) @ up + offset).min())
+            for b in self.gripper.boxes(c.width_m).values()
+        )
+        back = (clearance - lowest) / down
+        if back > self.gripper.pad_depth_m / 2:
+            return None
+        pose = c.pose.copy()
+        pose[:3, 3] -= c.pose[:3, 2] * back
+        parts = {**c.parts, "lifted_mm": back * 1000}
+        return Candidate(pose, c.width_m, c.source, c.score, parts)
 
     def _score(
         self,

@@ -1,0 +1,279 @@
+"""Closed-loop grasp success in simulation, side by side: interaction-warped grasps (the full
+pipeline's ranking), our model-free fallback alone, and a naive baseline (top-down at the cloud
+centroid across the narrow axis).
+
+Scenes: held-out procedural instances of every bundled category plus a few other shapes, upright
+on a table at random yaws, rendered to RGB-D by the D435-like camera of warpgrasp.synthetic
+(640x480 and 1280x720 alternately; quantised depth, distance-scaled noise, missing edge depth).
+Each object's grasps are executed in pybullet (warpgrasp.simulation: floating Robotiq 2F-85
+geometry, 60 N per finger, friction 0.8), lifted 10 cm and held 2 s.
+
+    python bench/grasp_success.py [--scenes 24] [--seed 0] [--no-report]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.report import REPORT, chamfer_mm, machine, table, write_section
+from warpgrasp.models.grasping.gripper import ROBOTIQ_2F85, grasp_frame
+from warpgrasp.models.shape.procedural import HELD_OUT_SEED_START
+from warpgrasp.models.zoo import available, load_model
+from warpgrasp.pipelines.grasp import GraspStage
+from warpgrasp.pipelines.predict import Pipeline, _near
+from warpgrasp.pipelines.shape import ShapedObject
+from warpgrasp.results import PredictOptions
+from warpgrasp.simulation import GraspSimulator
+from warpgrasp.synthetic import D435_640, D435_1280, OTHER_SHAPES, look_at, place_objects, render
+
+METHODS = ("warped", "warped_top3", "fallback", "naive")
+YAW_PERIOD = {"mug": 360.0, "box": 180.0, "open_box": 180.0}  # others: symmetric about z
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k/n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def naive_grasp(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
+    """Top-down at the observed cloud's centroid, closing across its narrow horizontal axis."""
+    centred = points - points.mean(0)
+    flat = centred - np.outer(centred @ up, up)
+    _, _, vt = np.linalg.svd(flat, full_matrices=False)
+    narrow = vt[1] - (vt[1] @ up) * up
+    narrow /= np.linalg.norm(narrow)
+    span = flat @ narrow
+    width = float(span.max() - span.min()) + 0.01
+    return grasp_frame(-up, narrow, points.mean(0)), min(width, ROBOTIQ_2F85.stroke_m)
+
+
+def scene_categories(n_scenes: int, rng: np.random.Generator) -> list[list[str]]:
+    """Three objects a scene, cycling through every category and other shape evenly."""
+    names = [*available(), *OTHER_SHAPES]
+    order = [names[i % len(names)] for i in range(3 * n_scenes)]
+    rng.shuffle(order)
+    return [order[3 * i : 3 * i + 3] for i in range(n_scenes)]
+
+
+def run(n_scenes: int, seed: int) -> dict:
+    torch.set_num_threads(2)
+    rng = np.random.default_rng(seed)
+    models = {n: load_model(n) for n in available()}
+    pipeline = Pipeline(models)
+    fallback = GraspStage({})
+    trials: list[dict] = []
+    frame_seconds = []
+    for s, cats in enumerate(scene_categories(n_scenes, rng)):
+        camera = D435_640 if s % 2 == 0 else D435_1280
+        objects = place_objects(cats, rng, seed_base=HELD_OUT_SEED_START + 1000 * s)
+        az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(45, 65))
+        dist = rng.uniform(0.6, 0.8)
+        eye = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        scene = render(objects, camera, look_at(eye, np.array([0.0, 0.0, 0.03])), rng)
+        frame = scene.frame
+        t0 = time.perf_counter()
+        result = pipeline.predict(frame, PredictOptions(include_mask=True, seed=seed))
+        frame_seconds.append(time.perf_counter() - t0)
+        # the same clouds and table again, for the other two methods (nothing they could not see)
+        seen = pipeline.perception(frame, None, None)
+        cam_to_world = scene.camera_pose
+        assert seen.plane is not None, "no table found"
+        up_c, offset = seen.plane.normal, seen.plane.offset
+        scene_pts = pipeline._scene_points(frame, up_c, offset)
+        sim = GraspSimulator([o.mesh for o in objects])
+        matched: dict[int, int] = {}
+        for i, obj in enumerate(result.objects):
+            mask = obj.mask.decode()
+            labels = scene.masks[mask]
+            labels = labels[labels >= 0]
+            if labels.size == 0:
+                continue
+            gt = int(np.bincount(labels).argmax())
+            iou = (mask & (scene.masks == gt)).sum() / (mask | (scene.masks == gt)).sum()
+            if iou > 0.5 and gt not in matched.values():
+                matched[i] = gt
+        for k, so in enumerate(objects):
+            row: dict = {"scene": s, "category": so.category, "camera": camera.width}
+            i = next((i for i, g in matched.items() if g == k), None)
+            if i is None:
+                row.update({m: False for m in METHODS}, found=False)
+                trials.append(row)
+                continue
+            obj, cloud = result.objects[i], seen.objects[i]
+            row.update(found=True, label=obj.label)
+            mesh_w = obj.mesh_trimesh().apply_transform(cam_to_world)
+            row["chamfer_mm"] = chamfer_mm(mesh_w.sample(3000), so.mesh.sample(3000))
+            pose_w = cam_to_world @ obj.pose.as_array()
+            row["centre_err_mm"] = 1000 * float(
+                np.linalg.norm(mesh_w.bounds.mean(0) - so.mesh.bounds.mean(0))
+            )
+            if so.category in YAW_PERIOD and obj.label == so.category:
+                d = np.degrees(
+                    np.arctan2(pose_w[1, 0], pose_w[0, 0])
+                    - np.arctan2(so.pose[1, 0], so.pose[0, 0])
+                )
+                p = YAW_PERIOD[so.category]
+                row["yaw_err_deg"] = float(abs((d + p / 2) % p - p / 2))
+
+            def execute(
+                method: str, pose_c: np.ndarray, width: float, k=k, row=row, sim=sim, T=cam_to_world
+            ) -> bool:
+                out = sim.trial(k, T @ pose_c, width)
+                row.setdefault("reasons", {}).setdefault(method, out.reason)
+                return out.success
+
+            warped = [(g.pose.as_array(), g.width_m, g.source) for g in obj.grasps]
+            row["warped_source"] = warped[0][2] if warped else None
+            row["warped"] = bool(warped) and execute("warped", warped[0][0], warped[0][1])
+            row["warped_top3"] = row["warped"] or any(
+                execute("warped_top3", p, w) for p, w, _ in warped[1:3]
+            )
+            others = scene_pts[~_near(scene_pts, cloud.points)]
+            view = cloud.points.mean(0) / np.linalg.norm(cloud.points.mean(0))
+            fb = fallback.grasps(ShapedObject(cloud, "unknown", None), others, up_c, offset, view)
+            row["fallback"] = bool(fb) and execute("fallback", fb[0].pose, fb[0].width_m)
+            pose_n, width_n = naive_grasp(cloud.points, up_c)
+            row["naive"] = execute("naive", pose_n, width_n)
+            for m, grasps in (("warped", warped), ("fallback", fb)):
+                if not grasps:
+                    row.setdefault("reasons", {})[m] = "no grasp"
+            trials.append(row)
+        done = sum(1 for t in trials if t.get("found"))
+        print(
+            f"scene {s + 1}/{n_scenes} ({camera.width}px, {', '.join(cats)}): "
+            f"{frame_seconds[-1]:.1f} s; so far warped {sum(t['warped'] for t in trials)}/"
+            f"{len(trials)}, naive {sum(t['naive'] for t in trials)}/{len(trials)} "
+            f"({done} found)",
+            flush=True,
+        )
+    return {"trials": trials, "frame_seconds": frame_seconds, "seed": seed, "scenes": n_scenes}
+
+
+def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float]]]:
+    by_cat: dict[str, list[dict]] = defaultdict(list)
+    for t in data["trials"]:
+        by_cat[t["category"]].append(t)
+    rows, rates = [], {}
+    for cat in [*available(), *OTHER_SHAPES, "all bundled", "all"]:
+        if cat == "all":
+            ts = data["trials"]
+        elif cat == "all bundled":
+            ts = [t for t in data["trials"] if t["category"] not in OTHER_SHAPES]
+        else:
+            ts = by_cat.get(cat, [])
+        if not ts:
+            continue
+        n = len(ts)
+        cells: list[object] = [cat, n, sum(t["found"] for t in ts)]
+        rates[cat] = {}
+        for m in METHODS:
+            k = sum(bool(t[m]) for t in ts)
+            lo, hi = wilson(k, n)
+            rates[cat][m] = k / n
+            cells.append(f"{100 * k / n:.0f}% [{100 * lo:.0f}–{100 * hi:.0f}]")
+        ch = [t["chamfer_mm"] for t in ts if "chamfer_mm" in t]
+        ce = [t["centre_err_mm"] for t in ts if "centre_err_mm" in t]
+        ye = [t["yaw_err_deg"] for t in ts if "yaw_err_deg" in t]
+        named = [t for t in ts if t.get("found")]
+        right = sum(t.get("label") == t["category"] for t in named)
+        cells += [
+            f"{np.mean(ch):.1f}" if ch else "-",
+            f"{np.mean(ce):.1f}" if ce else "-",
+            f"{np.median(ye):.0f}" if ye else "-",
+            f"{right}/{len(named)}" if cat not in OTHER_SHAPES else "-",
+        ]
+        rows.append(cells)
+    return rows, rates
+
+
+def plot(rates: dict[str, dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cats = [c for c in rates if c != "all"]
+    x = np.arange(len(cats))
+    fig, ax = plt.subplots(figsize=(11, 3.6))
+    for j, m in enumerate(METHODS):
+        ax.bar(x + (j - 1.5) * 0.2, [100 * rates[c][m] for c in cats], 0.2, label=m)
+    ax.set_xticks(x, cats, rotation=30, ha="right")
+    ax.set_ylabel("grasp success (%)")
+    ax.set_ylim(0, 105)
+    ax.axhline(90, color="grey", lw=0.8, ls="--")
+    ax.legend(ncol=4, fontsize=8, loc="lower right")
+    ax.set_title("Top-1 grasp success in simulation (lift 10 cm, hold 2 s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", type=int, default=24)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-report", action="store_true")
+    ap.add_argument("--json", help="also write every trial here")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    data = run(args.scenes, args.seed)
+    rows, rates = summarise(data)
+    header = ["category", "objects", "found", "warped top-1", "warped top-3", "fallback top-1",
+              "naive top-1", "Chamfer mm", "centre err mm", "yaw err deg", "named right"]  # fmt: skip
+    text = table(header, rows)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(data, indent=1))
+    if args.no_report:
+        return
+    png = REPORT.parent / "grasp_success.png"
+    plot(rates, png)
+    import pybullet
+
+    sources = [t.get("warped_source") for t in data["trials"] if t.get("found")]
+    geo = sum(s == "geometric" for s in sources)
+    fs = np.array(data["frame_seconds"])
+    write_section(
+        "grasp_success",
+        f"""## Grasp success in simulation (`bench/grasp_success.py`)
+
+{machine()}; pybullet API {pybullet.getAPIVersion()}; seed {args.seed}; {args.scenes} scenes of
+three objects (held-out procedural seeds from {HELD_OUT_SEED_START}, plus {", ".join(OTHER_SHAPES)}
+as objects outside the categories), 640x480 and 1280x720 frames alternately. Success = the object
+is still between the fingers after a 10 cm lift and a 2 s hold (pybullet, floating Robotiq 2F-85
+geometry, 60 N per finger, friction 0.8). An object the perception missed counts as a failure for
+every method. Rates with 95% Wilson intervals; "warped" is the pipeline's own top-ranked grasp
+({geo} of {len(sources)} top-1 grasps came from the geometric fallback because no transferred grasp
+was feasible or the fit was poor); "fallback" ranks only our model-free antipodal grasps; "naive"
+closes top-down at the observed centroid across the narrow axis. Chamfer (fitted mesh vs true
+mesh), centre error (their box centres) and yaw error (mugs and boxes, modulo symmetry, when named
+right) are means / medians over the objects found.
+
+{text}
+
+Time per frame (perception, naming, fitting, grasps): median {np.median(fs):.1f} s, max
+{fs.max():.1f} s. Whole run: {time.perf_counter() - t0:.0f} s.
+
+![grasp success per category](grasp_success.png)
+""",
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""The pybullet grasp trial: a good grasp holds, a grasp in the air or through the object does
+not, and trials repeat exactly; the evaluation script runs end to end on one scene."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet", reason="needs the sim extra: pip install 'warpgrasp[sim]'")
+
+from warpgrasp.models.grasping.gripper import ROBOTIQ_2F85, grasp_frame
+from warpgrasp.simulation import GraspSimulator
+from warpgrasp.synthetic import place_objects
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    objects = place_objects(["box", "bottle"], np.random.default_rng(4))
+    return objects, GraspSimulator([o.mesh for o in objects])
+
+
+def across_narrow_side(obj, height_below_top: float = 0.025):
+    """A top-down grasp across the object's narrower horizontal side, from its true pose."""
+    rot = obj.pose[:3, :3]
+    local = (obj.mesh.vertices - obj.pose[:3, 3]) @ rot
+    ext = local.max(0) - local.min(0)
+    centre = rot @ ((local.max(0) + local.min(0)) / 2) + obj.pose[:3, 3]
+    axis = int(np.argmin(ext[:2]))
+    tcp = np.array([centre[0], centre[1], obj.mesh.bounds[1, 2] - height_below_top])
+    return grasp_frame(np.array([0.0, 0.0, -1.0]), rot[:, axis], tcp), float(ext[axis])
+
+
+def test_a_good_grasp_lifts_and_holds(scene) -> None:
+    objects, sim = scene
+    for k, obj in enumerate(objects):
+        pose, width = across_narrow_side(obj)
+        assert width + 0.01 < ROBOTIQ_2F85.stroke_m
+        out = sim.trial(k, pose, width + 0.01)
+        assert out.success and out.reason == "held", (obj.category, out)
+        assert 0.09 < out.lifted_m < 0.11  # lifted the full 10 cm
+
+
+def test_a_grasp_in_the_air_or_through_the_object_fails(scene) -> None:
+    objects, sim = scene
+    pose, width = across_narrow_side(objects[0])
+    air = pose.copy()
+    air[:3, 3] += [0.3, 0.3, 0.0]  # nowhere near anything
+    out = sim.trial(0, air, width)
+    assert not out.success and out.reason == "dropped" and abs(out.lifted_m) < 0.005
+    inside = pose.copy()
+    inside[:3, 3] = objects[0].mesh.bounds.mean(0)  # the pre-grasp pose inside the object
+    inside[:3, 3] -= inside[:3, 2] * -0.1  # (trial starts 10 cm back along the approach)
+    out = sim.trial(0, inside, width)
+    assert not out.success and out.reason == "collided at start"
+
+
+def test_too_narrow_an_opening_does_not_hold(scene) -> None:
+    objects, sim = scene
+    pose, width = across_narrow_side(objects[0])
+    out = sim.trial(0, pose, width - 0.03)  # the fingers land on the top instead
+    assert not out.success
+
+
+def test_trials_repeat_exactly(scene) -> None:
+    objects, sim = scene
+    pose, width = across_narrow_side(objects[1])
+    a, b = sim.trial(1, pose, width + 0.01), sim.trial(1, pose, width + 0.01)
+    assert a == b
+
+
+def test_grasp_success_benchmark_runs_on_one_scene(tmp_path) -> None:
+    out = tmp_path / "trials.json"
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "grasp_success.py"), "--scenes", "1",
+         "--no-report", "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert len(data["trials"]) == 3  # three objects a scene
+    for t in data["trials"]:
+        assert set(t) >= {"category", "found", "warped", "fallback", "naive"}
+    assert "warped top-1" in proc.stdout  # the table was printed

@@ -1,0 +1,279 @@
+"""Closed-loop grasp trials in pybullet (the ``sim`` extra): a floating parallel-jaw gripper
+with the Robotiq 2F-85's geometry executes one grasp on objects resting on a table, closes with
+a bounded force, lifts 10 cm and holds 2 s. Success: the object is still between the fingers.
+
+Objects collide through a convex decomposition of their mesh (pybullet's V-HACD, cached per
+mesh), since pybullet moves only convex pieces; the table and the gripper are boxes. Every trial
+starts from a fresh world, so trials are independent and repeatable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from .models.grasping.gripper import ROBOTIQ_2F85, Gripper
+from .models.shape.rotations import matrix_to_quaternion_xyzw
+
+CACHE = Path(os.environ.get("WARPGRASP_CACHE", Path.home() / ".cache" / "warpgrasp")) / "vhacd"
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    timestep_s: float = 1 / 240
+    settle_s: float = 0.3
+    approach_m: float = 0.10  # start this far back along the approach axis
+    approach_s: float = 0.6
+    close_s: float = 0.6
+    lift_m: float = 0.10
+    lift_s: float = 1.0
+    hold_s: float = 2.0
+    grip_force_n: float = 60.0  # per finger; the 2F-85 closes with 20-235 N
+    finger_speed_m_s: float = 0.15
+    friction: float = 0.8  # objects on the table and each other
+    pad_friction: float = 1.0  # rubber pads on plastic, ceramic, cardboard
+    # Torsional friction of a pad's contact patch, as an effective radius (m): about a third
+    # of the 2F-85 pad's 11 mm half width, so a rim grasp needs a real grip.
+    pad_spinning_friction_m: float = 0.004
+    # Mass from the mesh volume at the density of water: a full bottle or can weighs what it
+    # should, a plate or mug what its walls do; clipped to what a 2F-85 task would lift.
+    density_kg_m3: float = 1000.0
+    min_mass_kg: float = 0.03
+    max_mass_kg: float = 0.6
+    arm_force_n: float = 400.0  # how hard the floating base follows its target
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    success: bool
+    reason: str  # held | dropped | slipped | collided at start | ...
+    lifted_m: float  # how far the object rose
+
+
+def _pb() -> Any:
+    try:
+        import pybullet
+    except ImportError as exc:
+        raise RuntimeError(
+            "pybullet is not installed: pip install 'warpgrasp[sim]' (builds from source, ~2 min)"
+        ) from exc
+    return pybullet
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """pybullet and V-HACD print from C to stdout; keep them off the benchmark's output."""
+    fd = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(fd, 1)
+            os.close(fd)
+
+
+def convex_parts(mesh: trimesh.Trimesh) -> Path:
+    """A V-HACD decomposition of ``mesh`` as an .obj of convex parts, cached by content."""
+    key = hashlib.sha1(
+        np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
+        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+    ).hexdigest()[:16]
+    out = CACHE / f"{key}.obj"
+    if out.is_file():
+        return out
+    CACHE.mkdir(parents=True, exist_ok=True)
+    pb = _pb()
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "in.obj"
+        mesh.export(src)
+        part = Path(tmp) / "out.obj"
+        with _quiet():
+            client = pb.connect(pb.DIRECT)
+            pb.vhacd(
+                str(src), str(part), str(Path(tmp) / "log.txt"), resolution=100000,
+                maxNumVerticesPerCH=32, physicsClientId=client,
+            )  # fmt: skip
+            pb.disconnect(client)
+        part.replace(out)
+    return out
+
+
+class GraspSimulator:
+    """Trials on one scene: ``meshes`` in the world frame (z up), resting on the table z = 0."""
+
+    def __init__(
+        self,
+        meshes: list[trimesh.Trimesh],
+        gripper: Gripper = ROBOTIQ_2F85,
+        config: TrialConfig | None = None,
+    ):
+        self.meshes = meshes
+        self.gripper = gripper
+        self.config = config or TrialConfig()
+        self.parts = [convex_parts(m) for m in meshes]
+
+    def trial(self, target: int, grasp_pose: np.ndarray, width_m: float) -> TrialResult:
+        """Execute one grasp (4x4 grasp frame in the world: +z approach, +x closing) on object
+        ``target``; the other objects are there as obstacles."""
+        pb = _pb()
+        with _quiet():
+            client = pb.connect(pb.DIRECT)
+        try:
+            return self._run(pb, client, target, np.asarray(grasp_pose, float), width_m)
+        finally:
+            pb.disconnect(client)
+
+    # --- the world --------------------------------------------------------------------------
+    def _run(self, pb: Any, c: int, target: int, pose: np.ndarray, width: float) -> TrialResult:
+        cfg, g = self.config, self.gripper
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(cfg.timestep_s, physicsClientId=c)
+        table_shape = pb.createCollisionShape(
+            pb.GEOM_BOX, halfExtents=[1.0, 1.0, 0.05], physicsClientId=c
+        )
+        table = pb.createMultiBody(0, table_shape, basePosition=[0, 0, -0.05], physicsClientId=c)
+        pb.changeDynamics(table, -1, lateralFriction=cfg.friction, physicsClientId=c)
+        bodies = []
+        for mesh, parts in zip(self.meshes, self.parts, strict=True):
+            hull = mesh.convex_hull
+            com = hull.center_mass  # the body's origin; the parts are in world coordinates
+            shape = pb.createCollisionShape(
+                pb.GEOM_MESH, fileName=str(parts), collisionFramePosition=(-com).tolist(),
+                physicsClientId=c,
+            )  # fmt: skip
+            volume = mesh.volume if mesh.is_watertight else 0.3 * hull.volume
+            mass = float(np.clip(cfg.density_kg_m3 * volume, cfg.min_mass_kg, cfg.max_mass_kg))
+            body = pb.createMultiBody(
+                mass, shape, basePosition=[*com[:2], com[2] + 0.001], physicsClientId=c
+            )
+            # Bullet multiplies the two bodies' coefficients of a contact: the object's spinning
+            # friction of 1 leaves the pad's torsional friction as it is (the table has none).
+            pb.changeDynamics(
+                body, -1, lateralFriction=cfg.friction, spinningFriction=1.0, physicsClientId=c
+            )
+            bodies.append(body)
+        obj = bodies[target]
+        self._step(pb, c, cfg.settle_s)
+        start_z = pb.getBasePositionAndOrientation(obj, physicsClientId=c)[0][2]
+
+        opening = min(g.stroke_m, width + 0.02)
+        back = pose.copy()
+        back[:3, 3] -= pose[:3, 2] * cfg.approach_m
+        hand, base_c = self._gripper(pb, c, back, opening)
+        if self._touching(pb, c, hand, [table, *bodies]):
+            return TrialResult(False, "collided at start", 0.0)
+        # approach along +z of the grasp frame
+        self._move(pb, c, base_c, back, pose, cfg.approach_s)
+        # close with a bounded force
+        for j in (0, 1):
+            pb.setJointMotorControl2(
+                hand, j, pb.POSITION_CONTROL, targetPosition=g.stroke_m / 2,
+                force=cfg.grip_force_n, maxVelocity=cfg.finger_speed_m_s, physicsClientId=c,
+            )  # fmt: skip
+        self._step(pb, c, cfg.close_s)
+        lifted = pose.copy()
+        lifted[2, 3] += cfg.lift_m
+        self._move(pb, c, base_c, pose, lifted, cfg.lift_s)
+        self._step(pb, c, cfg.hold_s)
+        z = pb.getBasePositionAndOrientation(obj, physicsClientId=c)[0][2]
+        rise = z - start_z
+        held = bool(
+            pb.getContactPoints(hand, obj, 0, -1, physicsClientId=c)
+            and pb.getContactPoints(hand, obj, 1, -1, physicsClientId=c)
+        )
+        if rise > 0.5 * cfg.lift_m and held:
+            return TrialResult(True, "held", float(rise))
+        if rise > 0.5 * cfg.lift_m:
+            return TrialResult(False, "not between the fingers", float(rise))
+        return TrialResult(False, "dropped" if rise < 0.01 else "slipped", float(rise))
+
+    def _gripper(self, pb: Any, c: int, pose: np.ndarray, opening: float) -> tuple[int, int]:
+        """Palm (the base, in the grasp frame: TCP at the origin) and two prismatic fingers;
+        joint q = how far a finger has moved in from fully open (0 .. stroke/2)."""
+        g = self.gripper
+        boxes = g.boxes(g.stroke_m)  # fully open; the joints set the opening
+        palm = boxes["palm"]
+        palm_shape = pb.createCollisionShape(
+            pb.GEOM_BOX, halfExtents=palm.half.tolist(), collisionFramePosition=palm.centre.tolist(),
+            physicsClientId=c,
+        )  # fmt: skip
+        finger_shapes, finger_pos = [], []
+        for name in ("finger_left", "finger_right"):
+            b = boxes[name]
+            finger_shapes.append(
+                pb.createCollisionShape(
+                    pb.GEOM_BOX,
+                    halfExtents=b.half.tolist(),
+                    collisionFramePosition=[0.0, 0.0, float(b.centre[2])],
+                    physicsClientId=c,
+                )
+            )
+            finger_pos.append([float(b.centre[0]), 0.0, 0.0])
+        quat = matrix_to_quaternion_xyzw(pose[:3, :3]).tolist()
+        hand = pb.createMultiBody(
+            baseMass=0.8,
+            baseCollisionShapeIndex=palm_shape,
+            basePosition=pose[:3, 3].tolist(),
+            baseOrientation=quat,
+            linkMasses=[0.05, 0.05],
+            linkCollisionShapeIndices=finger_shapes,
+            linkVisualShapeIndices=[-1, -1],
+            linkPositions=finger_pos,
+            linkOrientations=[[0, 0, 0, 1]] * 2,
+            linkInertialFramePositions=[[0, 0, 0]] * 2,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2,
+            linkParentIndices=[0, 0],
+            linkJointTypes=[pb.JOINT_PRISMATIC] * 2,
+            linkJointAxis=[[1, 0, 0], [-1, 0, 0]],  # both close towards x = 0
+            physicsClientId=c,
+        )
+        q0 = (g.stroke_m - opening) / 2
+        for j in (0, 1):
+            pb.resetJointState(hand, j, q0, physicsClientId=c)
+            pb.setJointMotorControl2(
+                hand, j, pb.POSITION_CONTROL, targetPosition=q0, force=self.config.grip_force_n,
+                physicsClientId=c,
+            )  # fmt: skip
+            pb.changeDynamics(
+                hand, j, lateralFriction=self.config.pad_friction,
+                spinningFriction=self.config.pad_spinning_friction_m, physicsClientId=c,
+            )  # fmt: skip
+        pb.setCollisionFilterPair(hand, hand, 0, 1, 0, physicsClientId=c)
+        base_c = pb.createConstraint(
+            hand, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pose[:3, 3].tolist(),
+            childFrameOrientation=quat, physicsClientId=c,
+        )  # fmt: skip
+        pb.changeConstraint(base_c, maxForce=self.config.arm_force_n, physicsClientId=c)
+        return hand, base_c
+
+    def _move(
+        self, pb: Any, c: int, constraint: int, a: np.ndarray, b: np.ndarray, seconds: float
+    ) -> None:
+        """Drive the floating base in a straight line from a's position to b's; the rotation
+        stays the one the constraint was made with."""
+        steps = max(1, int(seconds / self.config.timestep_s))
+        for i in range(1, steps + 1):
+            p = a[:3, 3] + (b[:3, 3] - a[:3, 3]) * (i / steps)
+            pb.changeConstraint(
+                constraint, p.tolist(), maxForce=self.config.arm_force_n, physicsClientId=c
+            )
+            pb.stepSimulation(physicsClientId=c)
+
+    def _step(self, pb: Any, c: int, seconds: float) -> None:
+        for _ in range(max(1, int(seconds / self.config.timestep_s))):
+            pb.stepSimulation(physicsClientId=c)
+
+    @staticmethod
+    def _touching(pb: Any, c: int, hand: int, others: list[int]) -> bool:
+        pb.performCollisionDetection(physicsClientId=c)
+        return any(pb.getContactPoints(hand, o, physicsClientId=c) for o in others)
