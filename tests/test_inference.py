@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,26 @@ def test_partial_view_of_held_out_mug_is_completed(mug_model) -> None:
     partial_alone = chamfer_mm(cloud, full)
     assert chamfer_mm(fit.completed, full) < min(5.0, partial_alone)
     np.testing.assert_allclose(fit.extents, mesh.extents, atol=0.015)
+
+
+@pytest.mark.parametrize("mode", ["upright", "so3"])
+def test_refining_a_quick_fit_keeps_its_pose_and_improves_it(mug_model, mode: str) -> None:
+    from warpgrasp.pipelines.shape import QUICK_FIT
+
+    rng = np.random.default_rng(3)
+    rot = axis_angle([0, 0, 1], -1.2) if mode == "upright" else random_rotations(1, rng)[0]
+    mesh, pose, truth = known_instance(mug_model, rng, rot)
+    up = rot @ np.array([0.0, 0.0, 1.0])
+    cloud = sample_surface(mesh, 2000, seed=5) + rng.normal(scale=0.0005, size=(2000, 3))
+    fitter = ShapeFitter(mug_model, FitConfig(mode=mode))
+    quick = fitter.fit_many([cloud], up, replace(QUICK_FIT, mode=mode))[0]
+    refined = fitter.fit_many([cloud], up, init=[quick])[0]
+    assert refined.loss <= quick.loss * 1.05
+    assert chamfer_mm(refined.completed, truth) < 3.0
+    assert rotation_error_deg(refined.pose[:3, :3], quick.pose[:3, :3]) < 10.0  # no new search
+    assert rotation_error_deg(refined.pose[:3, :3], pose[:3, :3]) < 10.0
+    with pytest.raises(ValueError, match="init has 1 fits for 2 clouds"):
+        fitter.fit_many([cloud, cloud], up, init=[quick])
 
 
 def test_fit_is_deterministic_per_seed(mug_model) -> None:

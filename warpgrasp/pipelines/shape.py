@@ -61,6 +61,7 @@ class NamingConfig:
     unknown_above_mm: float = 3.5  # best quick fit's mean observed distance above this: unknown
     size_margin: float = 0.25  # relative slack on the size priors
     finalists: int = 2  # candidates that get a full fit
+    clear_ratio: float = 1.5  # runner-up's quick fit this much worse: only the best is refined
 
 
 @dataclass
@@ -150,17 +151,24 @@ class ShapeStage:
         objects: list[ObjectCloud],
         up: np.ndarray | None,
         config: FitConfig,
+        init: dict[tuple[int, str], ShapeFit] | None = None,
     ) -> dict[tuple[int, str], ShapeFit]:
-        """Run (object index, category) fits, batched per category model."""
+        """Run (object index, category) fits, batched per category model; jobs found in
+        ``init`` refine that fit, the others search from scratch."""
         out: dict[tuple[int, str], ShapeFit] = {}
+        init = init or {}
         for cat in dict.fromkeys(c for _, c in jobs):
-            idx = [i for i, c in jobs if c == cat]
-            for i, fit in zip(
-                idx,
-                self.fitters[cat].fit_many([objects[i].points for i in idx], up, config),
-                strict=True,
-            ):
-                out[(i, cat)] = fit
+            for warm in (False, True):
+                idx = [i for i, c in jobs if c == cat and ((i, c) in init) == warm]
+                if not idx:
+                    continue
+                fits = self.fitters[cat].fit_many(
+                    [objects[i].points for i in idx],
+                    up,
+                    config,
+                    [init[(i, cat)] for i in idx] if warm else None,
+                )
+                out.update({(i, cat): fit for i, fit in zip(idx, fits, strict=True)})
         return out
 
     def shape_many(
@@ -208,8 +216,12 @@ class ShapeStage:
             ranked = sorted(
                 (quick_fits[(i, c)].observed_chamfer_m, c) for j, c in shortlist if j == i
             )
-            finalists += [(i, c) for _, c in ranked[: self.naming.finalists]]
-        full_fits = self._fit_groups(finalists, objects, up, full)
+            # a clear winner needs no run-off
+            clear = len(ranked) > 1 and ranked[1][0] > self.naming.clear_ratio * ranked[0][0]
+            keep = 1 if clear else self.naming.finalists
+            finalists += [(i, c) for _, c in ranked[:keep]]
+        # the full fits refine the quick ones (same model, same cloud) instead of searching again
+        full_fits = self._fit_groups(finalists, objects, up, full, quick_fits)
         for i, cat in named:
             result[i] = ShapedObject(objects[i], objects[i].label, full_fits[(i, cat)])
         for i in dict.fromkeys(i for i, _ in shortlist):

@@ -234,6 +234,24 @@ class ShapeFitter:
             p.requires_grad_(True)
         return st, base
 
+    def _start_from(
+        self, st: _Starts, fit: ShapeFit, centre: np.ndarray, up_base: torch.Tensor | None
+    ) -> None:
+        """Set the (single) start to an earlier fit's parameters."""
+        with torch.no_grad():
+            st.params["z"][:] = torch.as_tensor(fit.latent) / self._std
+            st.params["scale"][:] = torch.as_tensor(fit.scale)
+            st.params["t"][:] = torch.as_tensor(fit.pose[:3, 3] - centre)
+            rot = torch.as_tensor(fit.pose[:3, :3])
+            if "theta" in st.params:  # upright: the yaw of base^T R (the small tilt restarts at 0)
+                assert up_base is not None
+                m = up_base.T @ rot
+                st.params["theta"][:] = torch.atan2(m[1, 0], m[0, 0])
+                st.params["tilt"][:] = 0.0
+            else:
+                st.fixed = rot[None].expand(len(st.fixed), 3, 3).clone()
+                st.params["r6"][:] = torch.eye(3, dtype=torch.float64)[:2]
+
     def _initial_rotations(
         self, cloud: np.ndarray, up: np.ndarray | None, s: int, rng: np.random.Generator
     ) -> np.ndarray:
@@ -267,10 +285,18 @@ class ShapeFitter:
         clouds: list[np.ndarray],
         up: np.ndarray | None = None,
         config: FitConfig | None = None,
+        init: list[ShapeFit] | None = None,
     ) -> list[ShapeFit]:
         """Fit several objects at once (same up direction): their starts share every step, which
-        on a CPU costs little more than one fit (each step is mostly dispatch overhead)."""
+        on a CPU costs little more than one fit (each step is mostly dispatch overhead).
+
+        ``init`` (one earlier fit of this model per cloud, e.g. a quick naming fit) refines
+        those instead of searching: one start per object, from its pose, scale and latent."""
         cfg = config or self.config
+        if init is not None:
+            if len(init) != len(clouds):
+                raise ValueError(f"init has {len(init)} fits for {len(clouds)} clouds")
+            cfg = replace(cfg, starts=1, survivors=1)
         if cfg.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
         started = time.perf_counter()
@@ -296,6 +322,8 @@ class ShapeFitter:
         for b, pts in enumerate(pts_list):
             rng = np.random.default_rng(cfg.seed)  # per object: a batched fit equals a single one
             st_b, up_base = fitter._init_starts(pts, up, rng)
+            if init is not None:
+                fitter._start_from(st_b, init[b], centres[b], up_base)
             k = cfg.observed_points
             pick = rng.choice(len(pts), k, replace=len(pts) < k) if len(pts) != k else np.arange(k)
             parts.append(st_b)
