@@ -200,3 +200,37 @@ def test_a_grasp_into_the_table_backs_off_until_the_fingertips_clear_it() -> Non
     deep = pose.copy()
     deep[2, 3] = -0.02  # would need more than half the pad to back off: rejected
     assert stage._lifted_off_table(Candidate(deep, 0.03, "plate.rim"), up, 0.0) is None
+
+
+def test_a_gripper_from_a_yaml_or_json_file_drives_the_pipeline(tmp_path: Path) -> None:
+    import json
+
+    import yaml
+
+    from warpgrasp.models.grasping.gripper import load_gripper
+    from warpgrasp.pipelines.factory import build_pipeline
+    from warpgrasp.settings import Settings, SettingsError
+
+    small = {**ROBOTIQ_2F85.to_json(), "name": "narrow_jaw", "stroke_m": 0.06}
+    (tmp_path / "narrow.yaml").write_text(yaml.safe_dump(small))
+    (tmp_path / "narrow.json").write_text(json.dumps(small))
+    for name in ("narrow.yaml", "narrow.json"):
+        g = load_gripper(tmp_path / name)
+        assert g.name == "narrow_jaw" and g.stroke_m == 0.06
+    assert load_gripper("franka_hand") is FRANKA_HAND
+    (tmp_path / "bad.yaml").write_text("stroke_m: [unclosed")
+    with pytest.raises(ValueError, match="not valid YAML"):
+        load_gripper(tmp_path / "bad.yaml")
+    (tmp_path / "typo.yaml").write_text(yaml.safe_dump({**small, "strok_m": 0.05}))
+    with pytest.raises(ValueError, match="unknown keys"):
+        load_gripper(tmp_path / "typo.yaml")
+    with pytest.raises(SettingsError, match="gripper"):
+        Settings.from_env({"WARPGRASP_GRIPPER": "no_such_gripper"})
+    settings = Settings.from_env({"WARPGRASP_GRIPPER": str(tmp_path / "narrow.yaml")})
+    pipeline = build_pipeline(settings, {"cup": load_model("cup")})
+    assert pipeline.grasps.gripper.stroke_m == 0.06
+    _, pts = _table_scene_object("cup")
+    fit = fit_shape(load_model("cup"), pts, up=np.array([0.0, 0.0, 1.0]), mode="upright")
+    obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "cup", fit)
+    got = pipeline.grasps.grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
+    assert got and all(g.width_m <= 0.06 for g in got)  # the cup's side is too wide: rims only

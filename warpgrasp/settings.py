@@ -36,12 +36,22 @@ class Settings(BaseModel):
     queue_size: int = Field(default=4, ge=0, le=1024)
     deadline_s: float = Field(default=60.0, gt=0)
     demonstrations_dir: Path = Path("~/.local/share/warpgrasp/demonstrations")
+    # a bundled gripper (robotiq_2f85, franka_hand) or a .json/.yaml description file
+    gripper: str = "robotiq_2f85"
 
     @field_validator("sam_checkpoint", "detic_config", "detic_checkpoint", "grounding_dino_dir")
     @classmethod
     def _exists(cls, v: Path | None) -> Path | None:
         if v is not None and not Path(v).exists():
             raise ValueError(f"path does not exist: {v}")
+        return v
+
+    @field_validator("gripper")
+    @classmethod
+    def _gripper(cls, v: str) -> str:
+        from .models.grasping.gripper import load_gripper
+
+        load_gripper(v)  # raises ValueError naming the problem
         return v
 
     @model_validator(mode="after")

@@ -113,8 +113,9 @@ def record_demonstration(
         if frame.camera.extrinsics is None:
             raise DemonstrationError("a world-frame gripper_pose needs camera.extrinsics")
         pose = np.linalg.inv(frame.camera.extrinsics) @ pose
-    if gripper not in GRIPPERS:
-        raise DemonstrationError(f"unknown gripper {gripper!r}; known: {sorted(GRIPPERS)}")
+    known = {**GRIPPERS, pipeline.grasps.gripper.name: pipeline.grasps.gripper}
+    if gripper not in known:
+        raise DemonstrationError(f"unknown gripper {gripper!r}; known: {sorted(known)}")
     cat = pipeline.shapes.category_for(category)
     if cat is None:
         raise DemonstrationError(
@@ -127,7 +128,7 @@ def record_demonstration(
     mode: Mode = "upright" if up is not None else "so3"
     fitter = pipeline.shapes.fitters[cat]
     fit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode))
-    g = GRIPPERS[gripper]
+    g = known[gripper]
     demo = make_demonstration(name, cat, g, pose, fit.completed, fit.pose, fit.latent, fit.scale)
     # the paper's check of a demonstration: predict it back from a second, independent fit of
     # the same object; a demonstration that does not predict itself is ranked lower

@@ -30,4 +30,10 @@ def build_pipeline(
 
         assert settings.sam_checkpoint is not None
         segmenter = SamSegmenter(settings.sam_checkpoint, settings.sam_model_type, device=device)
-    return Pipeline(shape_models, Perception(detector=detector, segmenter=segmenter))
+    from ..models.grasping.gripper import load_gripper
+
+    return Pipeline(
+        shape_models,
+        Perception(detector=detector, segmenter=segmenter),
+        gripper=load_gripper(settings.gripper),
+    )

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..frames import RGBDFrame
 from ..models.grasping.demonstration import Demonstration
+from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper
 from ..models.shape.model import ShapeModel
 from ..results import Grasp, MaskRLE, Mesh, ObjectResult, Pose, PredictOptions, PredictResult
 from .clouds import backproject, voxel_downsample
@@ -33,6 +34,7 @@ class Pipeline:
         shape_models: dict[str, ShapeModel],
         perception: Perception | None = None,
         demonstrations: dict[str, list[Demonstration]] | None = None,
+        gripper: Gripper = ROBOTIQ_2F85,
     ):
         self.perception = perception or Perception()
         self.shapes = ShapeStage(shape_models)
@@ -41,7 +43,7 @@ class Pipeline:
             if demonstrations is not None
             else bundled_demonstrations(list(shape_models))
         )
-        self.grasps = GraspStage(demos)
+        self.grasps = GraspStage(demos, gripper)
 
     def set_user_demonstrations(self, demos: list[Demonstration]) -> None:
         """Replace the user demonstrations (bundled ones stay); one atomic swap, so a predict

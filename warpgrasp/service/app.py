@@ -187,6 +187,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 }
                 for n, m in sorted(state.shape_models.items())
             ],
+            "gripper": state.pipeline.grasps.gripper.to_json() if state.pipeline else None,
             "detector": state.settings.detector,
             "segmenter": state.settings.segmenter,
             "device": state.device,
@@ -332,7 +333,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return outcome
         frame, result = outcome
         page = await asyncio.get_running_loop().run_in_executor(
-            None, lambda: render_html(frame, result, "/viewer/plotly.min.js")
+            None,
+            lambda: render_html(
+                frame, result, "/viewer/plotly.min.js", gripper=state.pipeline.grasps.gripper
+            ),
         )
         return HTMLResponse(page)
 

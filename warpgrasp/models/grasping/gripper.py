@@ -122,6 +122,36 @@ FRANKA_HAND = Gripper(
 GRIPPERS = {g.name: g for g in (ROBOTIQ_2F85, FRANKA_HAND)}
 
 
+def load_gripper(spec: str | Path) -> Gripper:
+    """A bundled gripper by name (``robotiq_2f85``, ``franka_hand``), or one described in a
+    ``.json``, ``.yaml`` or ``.yml`` file with the fields of :class:`Gripper` (metres)."""
+    if str(spec) in GRIPPERS:
+        return GRIPPERS[str(spec)]
+    path = Path(spec)
+    if not path.is_file():
+        raise ValueError(
+            f"gripper {str(spec)!r}: neither a bundled gripper ({', '.join(GRIPPERS)}) "
+            "nor a description file"
+        )
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise ValueError(f"gripper description {path}: not valid YAML ({exc})") from None
+    elif path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"gripper description {path}: not valid JSON ({exc})") from None
+    else:
+        raise ValueError(f"gripper description {path}: use a .json, .yaml or .yml file")
+    if not isinstance(data, dict):
+        raise ValueError(f"gripper description {path}: expected a mapping of fields")
+    return Gripper.from_json(data)
+
+
 def grasp_frame(approach: np.ndarray, closing: np.ndarray, tcp: np.ndarray) -> np.ndarray:
     """A grasp pose (4, 4) from the approach (+z) and closing (+x) directions and the TCP;
     the closing direction is made orthogonal to the approach."""
