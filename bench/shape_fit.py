@@ -7,7 +7,7 @@ of ../shared/data/meshes/mugs_train when present. Metric: symmetric Chamfer (mm)
 completed shape and the full surface, and seconds per object. Models: our bundled mug and the
 paper's learned mug model (../shared/data/paper_models/mugs.npz, when present).
 
-    python bench/shape_fit.py [--objects 4] [--modes so3,upright,hemisphere] [--no-paper]
+    python bench/shape_fit.py [--objects 3] [--modes so3,upright,hemisphere] [--no-paper]
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--objects", type=int, default=4, help="objects per mode")
+    ap.add_argument("--objects", type=int, default=3, help="objects per mode")
     ap.add_argument("--modes", default="so3,upright,hemisphere")
     ap.add_argument("--no-paper", action="store_true", help="skip the (slow) paper method")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/BENCHMARKS.md")

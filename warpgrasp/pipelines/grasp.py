@@ -36,6 +36,10 @@ class GraspConfig:
     poor_fit_mm: float = (
         4.0  # above this observed distance the fit is not trusted: geometric grasps too
     )
+    # The way in must be clear too: the open gripper (width + open_margin_m) is checked at
+    # these distances back along the approach, where a robot starts its final straight move.
+    approach_m: tuple[float, ...] = (0.05, 0.10)
+    open_margin_m: float = 0.02
 
 
 def geometric_grasps(
@@ -159,11 +163,31 @@ class GraspStage:
             if c is None:
                 continue
             hits = colliding_points(c.pose, self.gripper, c.width_m, obstacles)
-            if hits > self.config.collision_points:
+            if hits > self.config.collision_points or not self._approach_clear(
+                c, obstacles, up, offset
+            ):
                 continue
             self._score(c, obj, up, view_dir, hits)
             kept.append(c)
         return kept
+
+    def _approach_clear(
+        self, c: Candidate, obstacles: np.ndarray, up: np.ndarray | None, offset: float | None
+    ) -> bool:
+        """No collision for the open gripper on its straight way in to the grasp."""
+        opening = min(self.gripper.stroke_m, c.width_m + self.config.open_margin_m)
+        for back in self.config.approach_m:
+            pose = c.pose.copy()
+            pose[:3, 3] -= c.pose[:3, 2] * back
+            if (
+                colliding_points(pose, self.gripper, opening, obstacles)
+                > self.config.collision_points
+            ):
+                return False
+            if up is not None and offset is not None:
+                if below_plane(pose, self.gripper, opening, up, offset):
+                    return False
+        return True
 
     def _lifted_off_table(
         self, c: Candidate, up: np.ndarray, offset: float, clearance: float = 0.004

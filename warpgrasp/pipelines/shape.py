@@ -222,6 +222,17 @@ class ShapeStage:
             finalists += [(i, c) for _, c in ranked[:keep]]
         # the full fits refine the quick ones (same model, same cloud) instead of searching again
         full_fits = self._fit_groups(finalists, objects, up, full, quick_fits)
+        # a refined fit that still explains the cloud poorly gets a full search before the
+        # object is called unknown (a quick fit can start in the wrong basin)
+        shortlisted = list(dict.fromkeys(i for i, _ in shortlist))
+        best_mm = {
+            i: 1000.0 * min(full_fits[(j, c)].observed_chamfer_m for j, c in finalists if j == i)
+            for i in shortlisted
+        }
+        retry = [(i, c) for i, c in finalists if best_mm.get(i, 0.0) > self.naming.unknown_above_mm]
+        for key, fit in self._fit_groups(retry, objects, up, full).items():
+            if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
+                full_fits[key] = fit
         for i, cat in named:
             result[i] = ShapedObject(objects[i], objects[i].label, full_fits[(i, cat)])
         for i in dict.fromkeys(i for i, _ in shortlist):

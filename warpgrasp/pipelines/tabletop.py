@@ -25,10 +25,14 @@ class TabletopConfig:
     max_height_m: float = 0.45
     table_cell_m: float = 0.02  # grid of the table's extent
     support_margin_m: float = 0.03
+    object_reach_m: float = 0.25  # how far beyond the seen table an object may extend
+    min_base_points: int = 10  # points of an object's base over the table: it stands there
     voxel_m: float = 0.004
     eps_m: float = 0.012
     min_object_voxels: int = 25
-    max_base_height_m: float = 0.03  # an object's lowest points are this close to the table
+    # an object's lowest seen points are this close to the table (a ball's visible bottom is
+    # ~3 cm up: its underside is hidden and its silhouette loses depth at the edge)
+    max_base_height_m: float = 0.045
     min_top_height_m: float = 0.011  # and its top rises above the table's noise
     low_object_m: float = 0.02  # objects lower than this must also differ in colour from the table
     min_contrast: float = 25.0  # RGB distance between a low object and the table around it
@@ -131,6 +135,22 @@ def _table_region(
     return grid, lo
 
 
+def _over(
+    grid: np.ndarray, lo: np.ndarray, points_2d: np.ndarray, cell: float, reach: float = 0.0
+) -> np.ndarray:
+    """Which points (P, 2 in the table's plane) lie over the table grid, or within ``reach``
+    of it (P,) bool."""
+    if reach > 0:
+        pad = int(np.ceil(reach / cell))
+        grid = ndimage.binary_dilation(np.pad(grid, pad), iterations=pad)
+        lo = lo - pad * cell
+    idx = np.floor((points_2d - lo) / cell).astype(int)
+    inside = (idx >= 0).all(1) & (idx < grid.shape).all(1)
+    out = np.zeros(len(points_2d), dtype=bool)
+    out[inside] = grid[idx[inside, 0], idx[inside, 1]]
+    return out
+
+
 def _masks_from_pixels(
     flat_pix: np.ndarray, h: int, w: int, split_fraction: float
 ) -> list[np.ndarray]:
@@ -193,11 +213,12 @@ def segment_tabletop(
     above = (height > threshold) & (height < config.max_height_m)
     above &= ~flying_pixels(depth, 0.03).ravel()[pix]
     cand = np.flatnonzero(above)
-    cell = np.floor((pts[cand] @ basis.T - lo) / config.table_cell_m).astype(int)
-    inside = (cell >= 0).all(1) & (cell < grid.shape).all(1)
-    ok = np.zeros(len(cand), dtype=bool)
-    ok[inside] = grid[cell[inside, 0], cell[inside, 1]]
-    cand = cand[ok]
+    # Near the table for clustering; each cluster must then stand on the table (below). A tall
+    # object at the far edge of the view hides all the table around and under it, so its own
+    # points need not lie over table seen in this frame; its base does.
+    on_table = _over(grid, lo, pts[cand] @ basis.T, config.table_cell_m)
+    reach = _over(grid, lo, pts[cand] @ basis.T, config.table_cell_m, config.object_reach_m)
+    cand, on_table = cand[reach], on_table[reach]
     if len(cand) == 0:
         return TabletopSegmentation(plane, labels.reshape(h, w), [])
     centres, inverse = voxel_downsample(pts[cand], config.voxel_m)
@@ -217,8 +238,13 @@ def segment_tabletop(
         # stands on the table (its bottom is near the plane) and rises above the table's noise,
         # which grows with distance
         min_top = max(config.min_top_height_m, 4.0 * config.noise_per_m2 * z * z)
-        if np.percentile(hk, 5) > config.max_base_height_m or np.percentile(hk, 95) < min_top:
+        if np.percentile(hk, 95) < min_top:
             continue
+        # its base is near the plane and over the table: a tall object seen from above shows
+        # little of its bottom, so a few points suffice (not a percentile of all of them)
+        base = hk < config.max_base_height_m
+        if np.count_nonzero(base & on_table[members]) < config.min_base_points:
+            continue  # floating above the table, or standing beside it
         flat_pix = pix[cand[members]]
         for mask in _masks_from_pixels(flat_pix, h, w, config.split_min_fraction):
             # a low, flat patch that looks like the table around it is a depth artefact of the
