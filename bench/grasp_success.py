@@ -51,6 +51,28 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+RIM_GRASPABLE = {"mug", "cup", "bowl", "plate", "open_box"}  # thin walls fit any stroke
+
+
+def graspable(mesh, category: str, stroke: float = ROBOTIQ_2F85.stroke_m) -> bool:
+    """Can a parallel gripper of this stroke hold it at all: by a rim or wall, or across the
+    narrowest horizontal width of some 1 cm slice (a bottle's neck counts), with 5 mm of
+    clearance? Wide cans and big boxes cannot."""
+    if category in RIM_GRASPABLE:
+        return True
+    pts = np.asarray(mesh.sample(20000, seed=0))
+    angles = np.linspace(0, np.pi, 90, endpoint=False)
+    dirs = np.stack([np.cos(angles), np.sin(angles)], 1)  # (90, 2)
+    z = pts[:, 2]
+    for lo in np.arange(z.min() + 0.005, z.max() - 0.005, 0.01):
+        band = pts[(z >= lo) & (z < lo + 0.01), :2]
+        if len(band) >= 30:
+            proj = band @ dirs.T
+            if float((proj.max(0) - proj.min(0)).min()) <= stroke - 0.005:
+                return True
+    return False
+
+
 def naive_grasp(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
     """Top-down at the observed cloud's centroid, closing across its narrow horizontal axis."""
     centred = points - points.mean(0)
@@ -109,7 +131,12 @@ def run(n_scenes: int, seed: int) -> dict:
             if iou > 0.5 and gt not in matched.values():
                 matched[i] = gt
         for k, so in enumerate(objects):
-            row: dict = {"scene": s, "category": so.category, "camera": camera.width}
+            row: dict = {
+                "scene": s,
+                "category": so.category,
+                "camera": camera.width,
+                "graspable": graspable(so.mesh, so.category),
+            }
             i = next((i for i, g in matched.items() if g == k), None)
             if i is None:
                 row.update({m: False for m in METHODS}, found=False)
@@ -172,15 +199,16 @@ def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float
     rows, rates = [], {}
     for cat in [*available(), *OTHER_SHAPES, "all bundled", "all"]:
         if cat == "all":
-            ts = data["trials"]
+            every = data["trials"]
         elif cat == "all bundled":
-            ts = [t for t in data["trials"] if t["category"] not in OTHER_SHAPES]
+            every = [t for t in data["trials"] if t["category"] not in OTHER_SHAPES]
         else:
-            ts = by_cat.get(cat, [])
+            every = by_cat.get(cat, [])
+        ts = [t for t in every if t["graspable"]]  # rates over objects a 2F-85 can hold
         if not ts:
             continue
         n = len(ts)
-        cells: list[object] = [cat, n, sum(t["found"] for t in ts)]
+        cells: list[object] = [cat, f"{n} of {len(every)}", sum(t["found"] for t in ts)]
         rates[cat] = {}
         for m in METHODS:
             k = sum(bool(t[m]) for t in ts)
@@ -234,7 +262,7 @@ def main() -> None:
     t0 = time.perf_counter()
     data = run(args.scenes, args.seed)
     rows, rates = summarise(data)
-    header = ["category", "objects", "found", "warped top-1", "warped top-3", "fallback top-1",
+    header = ["category", "graspable objects", "found", "warped top-1", "warped top-3", "fallback top-1",
               "naive top-1", "Chamfer mm", "centre err mm", "yaw err deg", "named right"]  # fmt: skip
     text = table(header, rows)
     print(text)
@@ -261,7 +289,10 @@ geometry, 60 N per finger, friction 0.8). An object the perception missed counts
 every method. Rates with 95% Wilson intervals; "warped" is the pipeline's own top-ranked grasp
 ({geo} of {len(sources)} top-1 grasps came from the geometric fallback because no transferred grasp
 was feasible or the fit was poor); "fallback" ranks only our model-free antipodal grasps; "naive"
-closes top-down at the observed centroid across the narrow axis. Chamfer (fitted mesh vs true
+closes top-down at the observed centroid across the narrow axis. Rates are over the objects a
+2F-85 can hold at all (by a rim or wall, or across a horizontal width under 80 mm): the
+generators also make cans and boxes wider than the 85 mm stroke, which no grasp can lift; they
+stay in the scenes as obstacles and are counted in the "graspable objects" column. Chamfer (fitted mesh vs true
 mesh), centre error (their box centres) and yaw error (mugs and boxes, modulo symmetry, when named
 right) are means / medians over the objects found.
 

@@ -135,8 +135,9 @@ class GraspStage:
         if not kept and not any(c.source == "geometric" for c in cands):
             # every transferred grasp is blocked here (a neighbour, the table): the object is
             # still graspable, so try the model-free ones before giving up
+            # from the completed shape: a partial view's extents underestimate the width
             geo = geometric_grasps(
-                obj.cloud.points, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
+                own, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
             )
             kept = self._feasible(geo, obj, obstacles, up, offset, view_dir)
         kept.sort(key=lambda c: -c.score)
