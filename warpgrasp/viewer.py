@@ -113,22 +113,16 @@ def scene_traces(
         colour = "rgb({},{},{})".format(*_colour(i))
         mesh = meshes[i] if meshes is not None else _result_mesh(obj)
         if mesh is not None and len(mesh.faces):
-            v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
             traces.append(
-                {
-                    "type": "mesh3d",
-                    "name": f"{obj.id} {obj.label}",
-                    "x": _r(v[:, 0]),
-                    "y": _r(v[:, 1]),
-                    "z": _r(v[:, 2]),
-                    "i": f[:, 0].tolist(),
-                    "j": f[:, 1].tolist(),
-                    "k": f[:, 2].tolist(),
-                    "color": colour,
-                    "opacity": 0.55,
-                    "showlegend": True,
-                    "hovertext": f"{obj.id} {obj.label} ({obj.score:.2f})",
-                }
+                _mesh3d(
+                    f"{obj.id} {obj.label}",
+                    np.asarray(mesh.vertices),
+                    np.asarray(mesh.faces),
+                    color=colour,
+                    opacity=0.55,
+                    showlegend=True,
+                    hovertext=f"{obj.id} {obj.label} ({obj.score:.2f})",
+                )
             )
         for rank, g in enumerate(obj.grasps[:grasps_per_object]):
             traces.append(_gripper_trace(g.pose.as_array(), g.width_m, gripper, colour, obj, rank))
@@ -147,22 +141,31 @@ def _gripper_trace(
     for n, box in enumerate(gripper.boxes(width).values()):
         verts.append(box_corners(pose, box))  # (8, 3)
         faces.append(_BOX_FACES + 8 * n)
-    v, f = np.concatenate(verts), np.concatenate(faces)
+    return _mesh3d(
+        f"{obj.id} grasp {rank + 1}",
+        np.concatenate(verts),
+        np.concatenate(faces),
+        color=colour,
+        opacity=0.9 if rank == 0 else 0.35,
+        showlegend=rank == 0,
+        flatshading=True,
+        hovertext=f"{obj.id} {obj.label} grasp {rank + 1}: width "
+        f"{width * 1000:.0f} mm, score {obj.grasps[rank].score:.2f}",
+    )
+
+
+def _mesh3d(name: str, v: np.ndarray, f: np.ndarray, **style: Any) -> dict[str, Any]:
+    """A plotly mesh3d trace of vertices (V, 3) and triangles (F, 3)."""
     return {
         "type": "mesh3d",
-        "name": f"{obj.id} grasp {rank + 1}",
+        "name": name,
         "x": _r(v[:, 0]),
         "y": _r(v[:, 1]),
         "z": _r(v[:, 2]),
         "i": f[:, 0].tolist(),
         "j": f[:, 1].tolist(),
         "k": f[:, 2].tolist(),
-        "color": colour,
-        "opacity": 0.9 if rank == 0 else 0.35,
-        "showlegend": rank == 0,
-        "flatshading": True,
-        "hovertext": f"{obj.id} {obj.label} grasp {rank + 1}: width "
-        f"{width * 1000:.0f} mm, score {obj.grasps[rank].score:.2f}",
+        **style,
     }
 
 
