@@ -103,7 +103,16 @@ def run(n_scenes: int, seed: int) -> dict:
     frame_seconds = []
     for s, cats in enumerate(scene_categories(n_scenes, rng)):
         camera = D435_640 if s % 2 == 0 else D435_1280
-        objects = place_objects(cats, rng, seed_base=HELD_OUT_SEED_START + 1000 * s)
+        for attempt in range(20):  # three big objects may not fit the table: draw again
+            try:
+                objects = place_objects(
+                    cats, rng, seed_base=HELD_OUT_SEED_START + 1000 * s + 50 * attempt
+                )
+                break
+            except RuntimeError:
+                continue
+        else:
+            raise RuntimeError(f"scene {s}: could not place {cats} on the table")
         az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(45, 65))
         dist = rng.uniform(0.6, 0.8)
         eye = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])

@@ -73,6 +73,12 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=3, help="objects per mode")
     ap.add_argument("--modes", default="so3,upright,hemisphere")
     ap.add_argument("--no-paper", action="store_true", help="skip the (slow) paper method")
+    ap.add_argument(
+        "--paper-on-every-model",
+        action="store_true",
+        help="also run the paper's method with the paper's model (~50 s a fit; by default it "
+        "runs on our bundled model only, which compares the two inferences on one model)",
+    )
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/BENCHMARKS.md")
     args = ap.parse_args()
     torch.set_num_threads(min(2, torch.get_num_threads()))
@@ -95,7 +101,10 @@ def main() -> None:
                 ours_c.append(chamfer_mm(fit.completed, full))
                 ours_t.append(fit.seconds)
                 partial_c.append(chamfer_mm(cloud, full))
-                if not args.no_paper:
+                run_paper = not args.no_paper and (
+                    args.paper_on_every_model or model_name.startswith("ours")
+                )
+                if run_paper:
                     p = paper_fit(model, cloud, mode=mode, up=up)
                     paper_c.append(chamfer_mm(p["completed"], full))
                     paper_t.append(p["seconds"])

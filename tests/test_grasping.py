@@ -234,3 +234,23 @@ def test_a_gripper_from_a_yaml_or_json_file_drives_the_pipeline(tmp_path: Path) 
     obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "cup", fit)
     got = pipeline.grasps.grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
     assert got and all(g.width_m <= 0.06 for g in got)  # the cup's side is too wide: rims only
+
+
+def test_batched_collision_counts_match_one_box_at_a_time() -> None:
+    from warpgrasp.models.grasping.collision import colliding_counts
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.15, 0.15, size=(4000, 3))
+    poses = np.tile(np.eye(4), (12, 1, 1))
+    poses[:, :3, :3] = random_rotations(12, rng)
+    poses[:, :3, 3] = rng.uniform(-0.05, 0.05, size=(12, 3))
+    widths = rng.uniform(0.0, 0.085, size=12)
+    got = colliding_counts(poses, widths, ROBOTIQ_2F85, points)
+    want = [
+        sum(points_in_box(points, p, b).sum() for b in ROBOTIQ_2F85.boxes(w).values())
+        for p, w in zip(poses, widths, strict=True)
+    ]
+    assert got.tolist() == want and max(want) > 50  # the boxes really are full of points
+    far = poses.copy()
+    far[:, :3, 3] += 10.0
+    assert colliding_counts(far, widths, ROBOTIQ_2F85, points).sum() == 0

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..models.grasping.collision import below_plane, colliding_points
+from ..models.grasping.collision import below_plane, colliding_counts
 from ..models.grasping.demonstration import Demonstration, transfer
 from ..models.grasping.gripper import (
     ROBOTIQ_2F85,
@@ -153,7 +153,7 @@ class GraspStage:
         view_dir: np.ndarray | None,
     ) -> list[Candidate]:
         """The candidates that keep off the table and the obstacles, scored."""
-        kept = []
+        placed: list[Candidate] = []
         for cand in cands:
             c: Candidate | None = cand
             if up is not None and offset is not None:
@@ -161,34 +161,54 @@ class GraspStage:
                     continue
                 if below_plane(cand.pose, self.gripper, cand.width_m, up, offset):
                     c = self._lifted_off_table(cand, up, offset)
-            if c is None:
-                continue
-            hits = colliding_points(c.pose, self.gripper, c.width_m, obstacles)
-            if hits > self.config.collision_points or not self._approach_clear(
-                c, obstacles, up, offset
-            ):
-                continue
-            self._score(c, obj, up, view_dir, hits)
-            kept.append(c)
+            if c is not None:
+                placed.append(c)
+        if not placed:
+            return []
+        limit = self.config.collision_points
+        hits = colliding_counts(
+            np.stack([c.pose for c in placed]),
+            np.array([c.width_m for c in placed]),
+            self.gripper,
+            obstacles,
+        )
+        free = [(c, int(h)) for c, h in zip(placed, hits, strict=True) if h <= limit]
+        clear = self._approach_clear([c for c, _ in free], obstacles, up, offset)
+        kept = []
+        for (c, h), ok in zip(free, clear, strict=True):
+            if ok:
+                self._score(c, obj, up, view_dir, h)
+                kept.append(c)
         return kept
 
     def _approach_clear(
-        self, c: Candidate, obstacles: np.ndarray, up: np.ndarray | None, offset: float | None
-    ) -> bool:
-        """No collision for the open gripper on its straight way in to the grasp."""
-        opening = min(self.gripper.stroke_m, c.width_m + self.config.open_margin_m)
-        for back in self.config.approach_m:
-            pose = c.pose.copy()
-            pose[:3, 3] -= c.pose[:3, 2] * back
-            if (
-                colliding_points(pose, self.gripper, opening, obstacles)
-                > self.config.collision_points
-            ):
-                return False
-            if up is not None and offset is not None:
-                if below_plane(pose, self.gripper, opening, up, offset):
-                    return False
-        return True
+        self,
+        cands: list[Candidate],
+        obstacles: np.ndarray,
+        up: np.ndarray | None,
+        offset: float | None,
+    ) -> list[bool]:
+        """Per candidate: no collision for the open gripper on its straight way in."""
+        if not cands:
+            return []
+        backs = self.config.approach_m
+        poses, widths = [], []
+        for c in cands:
+            opening = min(self.gripper.stroke_m, c.width_m + self.config.open_margin_m)
+            for back in backs:
+                pose = c.pose.copy()
+                pose[:3, 3] -= c.pose[:3, 2] * back
+                poses.append(pose)
+                widths.append(opening)
+        hits = colliding_counts(np.stack(poses), np.array(widths), self.gripper, obstacles)
+        ok = np.asarray((hits <= self.config.collision_points).reshape(len(cands), -1).all(1))
+        if up is not None and offset is not None:
+            on_table = [
+                not below_plane(p, self.gripper, w, up, offset)
+                for p, w in zip(poses, widths, strict=True)
+            ]
+            ok &= np.array(on_table).reshape(len(cands), -1).all(1)
+        return [bool(v) for v in ok.tolist()]
 
     def _lifted_off_table(
         self, c: Candidate, up: np.ndarray, offset: float, clearance: float = 0.004
