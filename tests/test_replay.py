@@ -237,7 +237,7 @@ def test_record_without_a_camera_says_so_and_fails(tmp_path, capsys) -> None:
         pytest.skip("a RealSense camera is connected")
     assert main(["record", "--out", str(tmp_path / "cap"), "--count", "2"]) == 2
     assert "no RealSense camera found" in capsys.readouterr().err
-    assert not list((tmp_path / "cap").glob("frame_*")) if (tmp_path / "cap").exists() else True
+    assert not list(tmp_path.glob("cap/frame_*"))  # nothing half-captured left behind
 
 
 @pytest.mark.shared_data

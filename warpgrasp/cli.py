@@ -275,7 +275,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
         max_objects=args.max_objects,
         meshes=args.meshes,
         views=not args.no_views,
-        workers=args.workers,
         retry_errors=args.retry_errors,
         seed=args.seed,
     )

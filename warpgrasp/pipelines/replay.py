@@ -50,11 +50,13 @@ class FrameSource:
 
 @dataclass
 class ReplayConfig:
+    """What to predict and write; how many frames run at once is how many predictors
+    ``Replay`` is given."""
+
     classes: list[str] | None = None
     max_objects: int | None = None
     meshes: str = "glb"  # glb | ply | none: one file per object under OUT/meshes/<frame>/
     views: bool = True  # OUT/views/<frame>.html and OUT/index.html
-    workers: int = 1
     retry_errors: bool = False
     seed: int = 0
 
