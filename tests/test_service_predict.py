@@ -267,3 +267,14 @@ def test_rle_round_trip() -> None:
     assert (
         rle.counts[0] == 0 and sum(rle.counts) == 35
     )  # starts with a (zero-length) background run
+
+
+def test_scores_say_how_well_the_named_model_explains_the_object(server, scene) -> None:
+    with Client(server) as client:
+        res = client.predict(scene.frame)
+    for obj in res.objects:
+        assert 0.0 <= obj.score <= 1.0
+        if obj.label != "unknown":  # named by fitting: the score follows the fit's distance
+            expected = np.exp(-obj.fit.observed_chamfer_mm / 3.0)
+            assert abs(obj.score - expected) < 1e-6
+            assert obj.score > 0.3  # named only when the model explains the points well

@@ -205,8 +205,8 @@ class ShapeStage:
                 else None
             )
             cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, obj, up, height)]
-            if not cands:
-                result[i] = self._unknown(obj, "unknown", up)
+            if not cands:  # no category comes in its size: nothing explains it
+                result[i] = self._unknown(replace(obj, score=0.0), "unknown", up)
             shortlist += [(i, c) for c in cands]
         quick_fits = self._fit_groups(shortlist, objects, up, quick)
         # the quick fits shortlist; full fits of the finalists decide (measured: quick fits alone
@@ -239,10 +239,13 @@ class ShapeStage:
             best_m, best = min(
                 (full_fits[(i, c)].observed_chamfer_m, c) for j, c in finalists if j == i
             )
+            # named by fitting: the score says how well the model explains the observed points
+            # (1 for a perfect fit, 0.37 at 3 mm mean distance)
+            scored = replace(objects[i], score=float(np.exp(-best_m * 1000.0 / 3.0)))
             if best_m * 1000.0 > self.naming.unknown_above_mm:
-                result[i] = self._unknown(objects[i], "unknown", up)
+                result[i] = self._unknown(scored, "unknown", up)
             else:
-                result[i] = ShapedObject(objects[i], best, full_fits[(i, best)])
+                result[i] = ShapedObject(scored, best, full_fits[(i, best)])
         return [result[i] for i in range(len(objects))]
 
     def _unknown(self, obj: ObjectCloud, label: str, up: np.ndarray | None) -> ShapedObject:
