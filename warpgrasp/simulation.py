@@ -249,6 +249,8 @@ class GraspSimulator:
                 spinningFriction=self.config.pad_spinning_friction_m, physicsClientId=c,
             )  # fmt: skip
         pb.setCollisionFilterPair(hand, hand, 0, 1, 0, physicsClientId=c)
+        # childFrameOrientation by keyword: the 9th positional argument is the *parent* frame's
+        # orientation, which holds the hand at the inverse rotation (the same only for 180°)
         base_c = pb.createConstraint(
             hand, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pose[:3, 3].tolist(),
             childFrameOrientation=quat, physicsClientId=c,
