@@ -109,7 +109,7 @@ def _already_aligned(depth_profile: Any, color_profile: Any) -> bool:
     )
 
 
-def iter_recording(path: str | Path, timeout_s: float = 2.0) -> Iterator[RGBDFrame]:
+def iter_recording(path: str | Path, timeout_s: float = 10.0) -> Iterator[RGBDFrame]:
     """Every frame of a ``.bag``/``.db3`` recording, in order, as fast as it decodes (no camera
     needed). Frame ids are ``<stem>_<index:06d>``, so a replay can resume by id."""
     path = Path(path)
@@ -134,14 +134,22 @@ def iter_recording(path: str | Path, timeout_s: float = 2.0) -> Iterator[RGBDFra
             if device.supports(rs.camera_info.serial_number)
             else None
         )
+        playback = device.as_playback()
         align = rs.align(rs.stream.color)
-        index = 0
+        index, idle = 0, 0.0
         while True:
-            ok, frameset = pipeline.try_wait_for_frames(int(timeout_s * 1000))
-            if not ok:
-                return  # end of the recording
-            yield frame_from_realsense(frameset, align, f"{path.stem}_{index:06d}", serial)
-            index += 1
+            ok, frameset = pipeline.try_wait_for_frames(500)
+            if ok:
+                idle = 0.0
+                yield frame_from_realsense(frameset, align, f"{path.stem}_{index:06d}", serial)
+                index += 1
+                continue
+            # The last frameset can come well after the one before it: stop only once the
+            # playback says it reached the end and a second more brought nothing.
+            idle += 0.5
+            stopped = playback.current_status() == rs.playback_status.stopped
+            if (stopped and idle >= 1.0) or idle >= timeout_s:
+                return
     finally:
         pipeline.stop()
 
@@ -149,7 +157,11 @@ def iter_recording(path: str | Path, timeout_s: float = 2.0) -> Iterator[RGBDFra
 def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30) -> Path:
     """Write frames to a ``.db3`` recording through a pyrealsense2 software device, the same
     recorder a camera uses, so it plays back through ``iter_recording`` like a real one.
-    All frames must share one camera (intrinsics and depth scale); extrinsics are not recorded."""
+    All frames must share one camera (intrinsics and depth scale); extrinsics are not recorded.
+
+    The recorder drops frames when its writer falls behind (seen on a loaded 2-core machine),
+    so the file is played back and counted; a short one is written again, paced more slowly,
+    and a recording that still lacks frames raises instead of looking complete."""
     rs = _rs()
     path = Path(path)
     if path.suffix.lower() != ".db3":
@@ -157,11 +169,21 @@ def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30
             f"{path}: pyrealsense2 {rs.__version__} records ROS 2 .db3 files only; "
             "name the output *.db3"
         )
-    it = iter(frames)
-    first = next(it, None)
-    if first is None:
+    todo = list(frames)
+    if not todo:
         raise RealSenseError("no frames to record")
-    cam = first.camera
+    kept = 0
+    for attempt in range(3):
+        _record_frames(rs, todo, path, fps, pace_s=0.02 * 3**attempt)
+        kept = sum(1 for _ in iter_recording(path))
+        if kept == len(todo):
+            return path
+    path.unlink(missing_ok=True)
+    raise RealSenseError(f"{path}: the recorder kept {kept} of {len(todo)} frames; not written")
+
+
+def _record_frames(rs: Any, todo: list[RGBDFrame], path: Path, fps: int, pace_s: float) -> None:
+    cam = todo[0].camera
     path.parent.mkdir(parents=True, exist_ok=True)
     path.unlink(missing_ok=True)
 
@@ -196,7 +218,7 @@ def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30
         sensor.open(profile)
         sensor.start(syncer)
     try:
-        for i, frame in enumerate([first, *it]):
+        for i, frame in enumerate(todo):
             if _intrinsics(frame.camera) != _intrinsics(cam):
                 raise RealSenseError(f"frame {i} has other intrinsics than frame 0")
             for sensor, profile, data, bpp in (
@@ -211,13 +233,13 @@ def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30
                 vf.frame_number = i
                 vf.profile = profile.as_video_stream_profile()
                 sensor.on_video_frame(vf)
-            time.sleep(0.02)  # let the recorder's writer thread keep up
+            time.sleep(pace_s)  # let the recorder's writer thread keep up
+        time.sleep(0.3)  # and write the last frames before the sensors stop
     finally:
         for sensor in sensors:
             sensor.stop()
             sensor.close()
         del recorder  # closes the file
-    return path
 
 
 def _intrinsics(cam: CameraIntrinsics) -> tuple[float, ...]:
