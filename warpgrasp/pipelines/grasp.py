@@ -113,10 +113,14 @@ class GraspStage:
                     )
         poor = obj.fit is None or obj.fit.observed_chamfer_m * 1000 > self.config.poor_fit_mm
         if poor or not cands:
-            cands += geometric_grasps(
-                obj.cloud.points, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
-            )
+            cands += self._geometric(obj.cloud.points, up)
         return cands
+
+    def _geometric(self, points: np.ndarray, up: np.ndarray | None) -> list[Candidate]:
+        """Model-free grasps of ``points``; without a table, "up" is the camera's -y."""
+        return geometric_grasps(
+            points, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
+        )
 
     def grasps(
         self,
@@ -134,12 +138,9 @@ class GraspStage:
         kept = self._feasible(cands, obj, obstacles, up, offset, view_dir)
         if not kept and not any(c.source == "geometric" for c in cands):
             # every transferred grasp is blocked here (a neighbour, the table): the object is
-            # still graspable, so try the model-free ones before giving up
-            # from the completed shape: a partial view's extents underestimate the width
-            geo = geometric_grasps(
-                own, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
-            )
-            kept = self._feasible(geo, obj, obstacles, up, offset, view_dir)
+            # still graspable, so try model-free ones, from the completed shape (a partial
+            # view's extents underestimate the width)
+            kept = self._feasible(self._geometric(own, up), obj, obstacles, up, offset, view_dir)
         kept.sort(key=lambda c: -c.score)
         return kept[: self.config.max_grasps]
 

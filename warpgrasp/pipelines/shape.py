@@ -211,8 +211,9 @@ class ShapeStage:
         quick_fits = self._fit_groups(shortlist, objects, up, quick)
         # the quick fits shortlist; full fits of the finalists decide (measured: quick fits alone
         # confuse a mug with a can on synthetic scenes, full fits do not)
+        shortlisted = list(dict.fromkeys(i for i, _ in shortlist))
         finalists: list[tuple[int, str]] = list(named)
-        for i in dict.fromkeys(i for i, _ in shortlist):
+        for i in shortlisted:
             ranked = sorted(
                 (quick_fits[(i, c)].observed_chamfer_m, c) for j, c in shortlist if j == i
             )
@@ -224,7 +225,6 @@ class ShapeStage:
         full_fits = self._fit_groups(finalists, objects, up, full, quick_fits)
         # a refined fit that still explains the cloud poorly gets a full search before the
         # object is called unknown (a quick fit can start in the wrong basin)
-        shortlisted = list(dict.fromkeys(i for i, _ in shortlist))
         best_mm = {
             i: 1000.0 * min(full_fits[(j, c)].observed_chamfer_m for j, c in finalists if j == i)
             for i in shortlisted
@@ -235,7 +235,7 @@ class ShapeStage:
                 full_fits[key] = fit
         for i, cat in named:
             result[i] = ShapedObject(objects[i], objects[i].label, full_fits[(i, cat)])
-        for i in dict.fromkeys(i for i, _ in shortlist):
+        for i in shortlisted:
             best_m, best = min(
                 (full_fits[(i, c)].observed_chamfer_m, c) for j, c in finalists if j == i
             )
