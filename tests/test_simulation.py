@@ -75,6 +75,34 @@ def test_trials_repeat_exactly(scene) -> None:
     assert a == b
 
 
+def test_a_plate_held_by_its_rim_stays_in_the_gripper() -> None:
+    """Held off-centre, a plate hangs from the pads: the trial must still see it held (its
+    centre rises less than the hand), and friction must not let it creep round the pads."""
+    (plate,) = place_objects(["plate"], np.random.default_rng(1))
+    sim = GraspSimulator([plate.mesh])
+    centre = plate.mesh.bounds.mean(0)
+    r = plate.mesh.extents[0] / 2
+    rim = np.array([centre[0] - r + 0.008, centre[1], plate.mesh.bounds[1, 2] - 0.006])
+    pose = grasp_frame(np.array([0.5, 0.0, -0.866]), np.array([1.0, 0.0, 0.0]), rim)
+    out = sim.trial(0, pose, 0.03)
+    assert out.success and out.reason == "held", out
+    # its lowest point left the table by most of the lift: it is held level, not swinging
+    assert out.lifted_m > 0.07
+
+
+def test_the_fingers_stay_centred_on_what_they_hold(scene) -> None:
+    """The 2F-85's fingers are coupled: a side grasp of a tall bottle does not slide it sideways
+    while held (two free finger joints let it drift several centimetres in the hold)."""
+    objects, sim = scene
+    bottle = objects[1]
+    centre = bottle.mesh.bounds.mean(0)
+    r = bottle.mesh.extents[0] / 2
+    tcp = np.array([centre[0], centre[1] - r + 0.012, 0.4 * bottle.mesh.bounds[1, 2]])
+    pose = grasp_frame(np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]), tcp)
+    out = sim.trial(1, pose, 2 * r + 0.01)
+    assert out.success and out.reason == "held", out
+
+
 def test_grasp_success_benchmark_runs_on_one_scene(tmp_path) -> None:
     out = tmp_path / "trials.json"
     proc = subprocess.run(

@@ -1,6 +1,7 @@
 """Closed-loop grasp trials in pybullet (the ``sim`` extra): a floating parallel-jaw gripper
 with the Robotiq 2F-85's geometry executes one grasp on objects resting on a table, closes with
-a bounded force, lifts 10 cm and holds 2 s. Success: the object is still between the fingers.
+a bounded force, lifts 10 cm and holds 2 s. Success: the object stays in the gripper (both pads
+on it, off the table, not moving in the hold).
 
 Objects collide through a convex decomposition of their mesh (pybullet's V-HACD, cached per
 mesh), since pybullet moves only convex pieces; the table and the gripper are boxes. Every trial
@@ -30,6 +31,9 @@ CACHE = Path(os.environ.get("WARPGRASP_CACHE", Path.home() / ".cache" / "warpgra
 @dataclass(frozen=True)
 class TrialConfig:
     timestep_s: float = 1 / 240
+    # Bullet's default of 50 iterations leaves friction unconverged: a plate held by its rim
+    # creeps round the pads (measured 1.6-2 cm in a 2 s hold; under 2 mm with 200)
+    solver_iterations: int = 200
     settle_s: float = 0.3
     approach_m: float = 0.10  # start this far back along the approach axis
     approach_s: float = 0.6
@@ -44,12 +48,19 @@ class TrialConfig:
     # Torsional friction of a pad's contact patch, as an effective radius (m): about a third
     # of the 2F-85 pad's 11 mm half width, so a rim grasp needs a real grip.
     pad_spinning_friction_m: float = 0.004
+    # Bullet applies spinning friction only where the contact's rolling friction is non-zero
+    # (bullet3 PR #4205); a pad's small rolling resistance (rubber) switches it on.
+    pad_rolling_friction_m: float = 0.0005
     # Mass from the mesh volume at the density of water: a full bottle or can weighs what it
     # should, a plate or mug what its walls do; clipped to what a 2F-85 task would lift.
     density_kg_m3: float = 1000.0
     min_mass_kg: float = 0.03
     max_mass_kg: float = 0.6
     arm_force_n: float = 400.0  # how hard the floating base follows its target
+    # success: the object left the table (its centre rose at least this much) and moved at
+    # most this far during the hold (slipping out of the pads moves it further)
+    min_rise_m: float = 0.025
+    max_hold_motion_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -137,7 +148,10 @@ class GraspSimulator:
     def _run(self, pb: Any, c: int, target: int, pose: np.ndarray, width: float) -> TrialResult:
         cfg, g = self.config, self.gripper
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
-        pb.setTimeStep(cfg.timestep_s, physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.timestep_s, numSolverIterations=cfg.solver_iterations,
+            physicsClientId=c,
+        )  # fmt: skip
         table_shape = pb.createCollisionShape(
             pb.GEOM_BOX, halfExtents=[1.0, 1.0, 0.05], physicsClientId=c
         )
@@ -159,8 +173,9 @@ class GraspSimulator:
             # Bullet multiplies the two bodies' coefficients of a contact: the object's spinning
             # friction of 1 leaves the pad's torsional friction as it is (the table has none).
             pb.changeDynamics(
-                body, -1, lateralFriction=cfg.friction, spinningFriction=1.0, physicsClientId=c
-            )
+                body, -1, lateralFriction=cfg.friction, spinningFriction=1.0, rollingFriction=1.0,
+                physicsClientId=c,
+            )  # fmt: skip
             bodies.append(body)
         obj = bodies[target]
         self._step(pb, c, cfg.settle_s)
@@ -184,18 +199,26 @@ class GraspSimulator:
         lifted = pose.copy()
         lifted[2, 3] += cfg.lift_m
         self._move(pb, c, base_c, pose, lifted, cfg.lift_s)
+        hold_start = np.array(pb.getBasePositionAndOrientation(obj, physicsClientId=c)[0])
         self._step(pb, c, cfg.hold_s)
-        z = pb.getBasePositionAndOrientation(obj, physicsClientId=c)[0][2]
-        rise = z - start_z
+        end = np.array(pb.getBasePositionAndOrientation(obj, physicsClientId=c)[0])
+        rise = float(end[2] - start_z)
         held = bool(
             pb.getContactPoints(hand, obj, 0, -1, physicsClientId=c)
             and pb.getContactPoints(hand, obj, 1, -1, physicsClientId=c)
         )
-        if rise > 0.5 * cfg.lift_m and held:
-            return TrialResult(True, "held", float(rise))
-        if rise > 0.5 * cfg.lift_m:
-            return TrialResult(False, "not between the fingers", float(rise))
-        return TrialResult(False, "dropped" if rise < 0.01 else "slipped", float(rise))
+        # "Stays in the gripper": both pads on it, off the table, and still during the hold.
+        # Not "its centre rose with the gripper": an object held off-centre (a plate by its
+        # rim) swings about the pads and its centre rises less than the hand.
+        off_table = not pb.getContactPoints(obj, table, physicsClientId=c)
+        still = float(np.linalg.norm(end - hold_start)) <= cfg.max_hold_motion_m
+        if rise < 0.01:
+            return TrialResult(False, "dropped", rise)
+        if held and off_table and still and rise >= cfg.min_rise_m:
+            return TrialResult(True, "held", rise)
+        if not held:
+            return TrialResult(False, "not between the fingers", rise)
+        return TrialResult(False, "slipped", rise)
 
     def _gripper(self, pb: Any, c: int, pose: np.ndarray, opening: float) -> tuple[int, int]:
         """Palm (the base, in the grasp frame: TCP at the origin) and two prismatic fingers;
@@ -246,9 +269,17 @@ class GraspSimulator:
             )  # fmt: skip
             pb.changeDynamics(
                 hand, j, lateralFriction=self.config.pad_friction,
-                spinningFriction=self.config.pad_spinning_friction_m, physicsClientId=c,
+                spinningFriction=self.config.pad_spinning_friction_m,
+                rollingFriction=self.config.pad_rolling_friction_m, physicsClientId=c,
             )  # fmt: skip
         pb.setCollisionFilterPair(hand, hand, 0, 1, 0, physicsClientId=c)
+        # The 2F-85's fingers are coupled by its linkage: they move together and centre what
+        # they hold. Two free prismatic joints let a held bottle push both aside (measured: it
+        # slid 3.4 cm in a 2 s hold). Ratio -1 keeps the two joints' positions equal.
+        gear = pb.createConstraint(
+            hand, 0, hand, 1, pb.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=c
+        )
+        pb.changeConstraint(gear, gearRatio=-1, maxForce=1000.0, erp=0.5, physicsClientId=c)
         # childFrameOrientation by keyword: the 9th positional argument is the *parent* frame's
         # orientation, which holds the hand at the inverse rotation (the same only for 180°)
         base_c = pb.createConstraint(
