@@ -138,8 +138,14 @@ def render(
     colors[:] = np.array([0.8, 0.62, 0.45]) * np.where(on_table[..., None], wood, 0.3)
     palette = rng.uniform(0.15, 0.95, size=(len(objects), 3))
     for k, obj in enumerate(objects):
-        area = obj.mesh.area
-        n = int(min(800_000, max(40_000, area / (0.0005**2))))
+        # splat surface samples at most half a pixel apart where the object is nearest, or
+        # the table shows through the gaps (holes in the depth and the masks)
+        near_z = max(
+            0.05,
+            float((obj.mesh.vertices @ world_to_cam[:3, :3].T)[:, 2].min() + world_to_cam[2, 3]),
+        )
+        spacing = 0.5 * near_z / max(camera.fx, camera.fy)
+        n = int(np.clip(obj.mesh.area / spacing**2, 40_000, 4_000_000))
         pts, face_idx = trimesh.sample.sample_surface(obj.mesh, n, seed=int(rng.integers(2**31)))
         shade = 0.55 + 0.45 * np.abs(obj.mesh.face_normals[face_idx] @ np.array([0.3, -0.4, 0.87]))
         cam = pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
