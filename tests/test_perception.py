@@ -74,3 +74,36 @@ def test_real_tabletops(shared_data: Path, name: str, count: int) -> None:
     assert res.plane is not None
     # real clutter: every object found, at most one spurious extra (reported in docs/BENCHMARKS.md)
     assert count - 1 <= len(res.objects) <= count + 1
+
+
+def _crop_bottom(frame: RGBDFrame, rows: int) -> RGBDFrame:
+    """The frame with its bottom ``rows`` cut off (the same camera, a shorter image)."""
+    from dataclasses import replace
+
+    h = frame.depth.shape[0] - rows
+    camera = replace(frame.camera, height=h)
+    return RGBDFrame(frame.color[:h].copy(), frame.depth[:h].copy(), camera, frame.frame_id)
+
+
+def test_an_object_cut_by_the_image_edge_is_kept_and_a_floating_one_is_not() -> None:
+    """A tall box whose base is below the image's bottom edge still stands on the table: the
+    table under it is out of view. The same box floating 15 cm up (held by a hand, an arm
+    reaching in) is not on the table: the table under it is in view."""
+    from warpgrasp.synthetic import SceneObject, look_at, place_objects, render
+
+    rng = np.random.default_rng(2)
+    (box,) = place_objects(["box"], rng)
+    eye = np.array([0.55, 0.0, 0.45])
+    pose = look_at(eye, box.mesh.bounds.mean(0))
+    scene = render([box], D435_640, pose, rng)
+    rows = np.flatnonzero((scene.masks == 0).any(1))
+    cut = scene.frame.depth.shape[0] - (rows.min() + rows.max()) // 2  # its lower half gone
+    cropped = _crop_bottom(scene.frame, int(cut))
+    res = Perception()(cropped)
+    assert len(res.objects) == 1
+    assert iou(res.objects[0].mask, scene.masks[: cropped.depth.shape[0]] == 0) > 0.9
+
+    lifted = box.mesh.copy().apply_translation([0.0, 0.0, 0.15])
+    floating = render([SceneObject("box", lifted, box.pose)], D435_640, pose, rng)
+    assert (floating.masks == 0).sum() > 2000  # in view, whole
+    assert Perception()(floating.frame).objects == []

@@ -191,6 +191,22 @@ def _contrast(color: np.ndarray, mask: np.ndarray, ring_px: int = 6) -> float:
     return float(np.linalg.norm(np.median(c[crop], axis=0) - np.median(c[ring], axis=0)))
 
 
+def _base_out_of_view(
+    points: np.ndarray, heights: np.ndarray, plane: SupportPlane, frame: RGBDFrame
+) -> bool:
+    """Is an object's base hidden because it lies outside the image (an object cut by the
+    frame's edge), rather than missing because the object floats (a hand, an arm reaching in)?
+    The table straight below its lowest seen points projects outside the image."""
+    low = points[heights <= np.percentile(heights, 10)]
+    feet = low - np.outer(low @ plane.normal + plane.offset, plane.normal)  # (P, 3) on the table
+    cam = frame.camera
+    z = np.maximum(feet[:, 2], 1e-6)
+    u = cam.fx * feet[:, 0] / z + cam.cx
+    v = cam.fy * feet[:, 1] / z + cam.cy
+    outside = (feet[:, 2] <= 0) | (u < 0) | (u >= cam.width) | (v < 0) | (v >= cam.height)
+    return bool(outside.mean() >= 0.5)
+
+
 def segment_tabletop(
     frame: RGBDFrame, config: TabletopConfig = TabletopConfig()
 ) -> TabletopSegmentation:
@@ -243,8 +259,10 @@ def segment_tabletop(
         # its base is near the plane and over the table: a tall object seen from above shows
         # little of its bottom, so a few points suffice (not a percentile of all of them)
         base = hk < config.max_base_height_m
-        if np.count_nonzero(base & on_table[members]) < config.min_base_points:
-            continue  # floating above the table, or standing beside it
+        if np.count_nonzero(
+            base & on_table[members]
+        ) < config.min_base_points and not _base_out_of_view(pts[cand[members]], hk, plane, frame):
+            continue  # floating above the table, or standing beside it (but within reach)
         flat_pix = pix[cand[members]]
         for mask in _masks_from_pixels(flat_pix, h, w, config.split_min_fraction):
             # a low, flat patch that looks like the table around it is a depth artefact of the
