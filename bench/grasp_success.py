@@ -93,7 +93,7 @@ def scene_categories(n_scenes: int, rng: np.random.Generator) -> list[list[str]]
     return [order[3 * i : 3 * i + 3] for i in range(n_scenes)]
 
 
-def run(n_scenes: int, seed: int) -> dict:
+def run(n_scenes: int, seed: int, only: set[int] | None = None) -> dict:
     torch.set_num_threads(2)
     rng = np.random.default_rng(seed)
     models = {n: load_model(n) for n in available()}
@@ -117,6 +117,8 @@ def run(n_scenes: int, seed: int) -> dict:
         dist = rng.uniform(0.6, 0.8)
         eye = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         scene = render(objects, camera, look_at(eye, np.array([0.0, 0.0, 0.03])), rng)
+        if only is not None and s not in only:
+            continue  # drawn all the same, so that the scenes asked for are the same ones
         frame = scene.frame
         t0 = time.perf_counter()
         result = pipeline.predict(frame, PredictOptions(include_mask=True, seed=seed))
@@ -172,6 +174,8 @@ def run(n_scenes: int, seed: int) -> dict:
             ) -> bool:
                 out = sim.trial(k, T @ pose_c, width)
                 row.setdefault("reasons", {}).setdefault(method, out.reason)
+                row.setdefault("executed", {}).setdefault(method, [])
+                row["executed"][method].append({"pose": (T @ pose_c).tolist(), "width": width})
                 return out.success
 
             warped = [(g.pose.as_array(), g.width_m, g.source) for g in obj.grasps]
@@ -266,10 +270,11 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=24)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-report", action="store_true")
-    ap.add_argument("--json", help="also write every trial here")
+    ap.add_argument("--json", help="also write every trial (with the grasps executed) here")
+    ap.add_argument("--only", type=int, nargs="+", help="run only these scene numbers (debugging)")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    data = run(args.scenes, args.seed)
+    data = run(args.scenes, args.seed, set(args.only) if args.only else None)
     rows, rates = summarise(data)
     header = ["category", "graspable objects", "found", "warped top-1", "warped top-3", "fallback top-1",
               "naive top-1", "Chamfer mm", "centre err mm", "yaw err deg", "named right"]  # fmt: skip
@@ -277,7 +282,7 @@ def main() -> None:
     print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(data, indent=1))
-    if args.no_report:
+    if args.no_report or args.only:
         return
     png = REPORT.parent / "grasp_success.png"
     plot(rates, png)
