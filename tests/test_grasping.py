@@ -3,6 +3,7 @@ model-free fallback."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,13 @@ from warpgrasp.models.grasping.demonstration import (
     held_points,
     transfer,
 )
-from warpgrasp.models.grasping.gripper import FRANKA_HAND, ROBOTIQ_2F85, Gripper, points_in_box
+from warpgrasp.models.grasping.gripper import (
+    FRANKA_HAND,
+    ROBOTIQ_2F85,
+    Gripper,
+    grasp_frame,
+    points_in_box,
+)
 from warpgrasp.models.grasping.kabsch import kabsch
 from warpgrasp.models.shape import procedural
 from warpgrasp.models.shape.inference import fit_shape
@@ -183,6 +190,69 @@ def test_when_every_transferred_grasp_is_blocked_the_fallback_still_grasps() -> 
     assert all(c.source == "cup.from_below" for c in stage.candidates(obj, np.array([0, 0, 1.0])))
     got = stage.grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
     assert got and all(g.source == "geometric" for g in got)
+
+
+def test_a_finger_that_would_land_on_the_seen_object_opens_and_recentres() -> None:
+    """A grasp 4 mm too narrow and 3 mm off-centre for a 70 mm box (the fit's error): the
+    stage opens and re-centres it so both fingers clear what was seen; a box wider than the
+    stroke gets no grasp; a grasp already clear is left as it is."""
+    from warpgrasp.pipelines.grasp import Candidate
+
+    box = trimesh.creation.box(extents=[0.07, 0.12, 0.10])
+    box.apply_translation([0.0, 0.0, 0.05])
+    seen = sample_surface(box, 6000, seed=0)
+    down = grasp_frame(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]), [0.003, 0, 0.085])
+    stage = GraspStage({})
+    tight = stage._clear_fingers(Candidate(down, 0.066, "box.top"), seen)
+    assert tight is not None and tight.parts["opened_mm"] > 4
+    local = (seen - tight.pose[:3, 3]) @ tight.pose[:3, :3]
+    for name, b in ROBOTIQ_2F85.boxes(tight.width_m).items():
+        assert not np.all(np.abs(local - b.centre) <= b.half, axis=1).any(), name
+    assert abs(tight.pose[0, 3]) < 0.001  # centred on the box again
+    clear = Candidate(down, 0.08, "box.top")
+    assert stage._clear_fingers(clear, seen) is clear
+    wide = trimesh.creation.box(extents=[0.084, 0.12, 0.10])
+    wide.apply_translation([0.0, 0.0, 0.05])
+    narrow = Candidate(grasp_frame([0, 0, -1.0], [1.0, 0, 0], [0, 0, 0.085]), 0.07, "box.top")
+    assert stage._clear_fingers(narrow, sample_surface(wide, 6000, seed=0)) is None
+
+
+def test_a_grasp_whose_palm_meets_the_object_backs_off_along_its_approach() -> None:
+    """A rim grasp transferred from a shallower model sits too deep: the palm is 7.5 mm into
+    the top. It backs off by that plus clearance; one needing more than half the pad depth
+    is dropped."""
+    from warpgrasp.pipelines.grasp import Candidate
+
+    box = trimesh.creation.box(extents=[0.05, 0.05, 0.10])
+    box.apply_translation([0.0, 0.0, 0.05])
+    pts = sample_surface(box, 6000, seed=0)
+    palm_behind = ROBOTIQ_2F85.finger_length_m - ROBOTIQ_2F85.pad_depth_m / 2  # 37.5 mm
+    stage = GraspStage({})
+    tcp_z = 0.10 - palm_behind - 0.0075
+    deep = Candidate(grasp_frame([0, 0, -1.0], [1.0, 0, 0], [0, 0, tcp_z]), 0.06, "cup.rim")
+    out = stage._back_off_palm(deep, pts, 0.004)
+    assert out is not None and out.parts["backed_off_mm"] == pytest.approx(11.5, abs=0.6)
+    assert out.pose[2, 3] == pytest.approx(tcp_z + 0.0115, abs=0.0006)
+    palm = ROBOTIQ_2F85.boxes(0.06)["palm"]
+    assert points_in_box(pts, out.pose, palm).sum() == 0
+    deeper = Candidate(grasp_frame([0, 0, -1.0], [1.0, 0, 0], [0, 0, tcp_z - 0.015]), 0.06, "x")
+    assert stage._back_off_palm(deeper, pts, 0.004) is None
+    clear = Candidate(grasp_frame([0, 0, -1.0], [1.0, 0, 0], [0, 0, 0.085]), 0.06, "x")
+    assert stage._back_off_palm(clear, pts, 0.004) is clear
+
+
+def test_an_object_fitted_as_the_wrong_category_still_gets_a_grasp_from_what_was_seen() -> None:
+    """A cup fitted with the bowl model: the bowl's rim grasps and its wide completed shape
+    give nothing feasible, so the grasps come from the observed cloud."""
+    _, pts = _table_scene_object("cup")
+    fit = fit_shape(load_model("bowl"), pts, up=np.array([0.0, 0.0, 1.0]), mode="upright")
+    obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "bowl", fit)
+    wide = fit.completed.copy()
+    wide[:, :2] *= 3.0  # a completed shape no stroke takes, as a wrong model can give
+    obj.fit = replace(fit, completed=wide)
+    got = GraspStage({}).grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
+    assert got and all(g.source == "geometric" for g in got)
+    assert all(g.width_m <= ROBOTIQ_2F85.stroke_m for g in got)
 
 
 def test_a_grasp_into_the_table_backs_off_until_the_fingertips_clear_it() -> None:

@@ -132,8 +132,10 @@ class GraspStage:
     ) -> list[Candidate]:
         """Feasible grasps for one object, best first. scene_points: everything observed (camera
         frame), other objects included; the object's own completed shape is checked too."""
+        # the object itself is an obstacle too, as fitted and as seen: where the fit is a few
+        # millimetres narrower than the object, a finger would land on top of it
         own = obj.fit.completed if obj.fit is not None else obj.cloud.points
-        obstacles = np.vstack([scene_points, own])
+        obstacles = np.vstack([scene_points, own, obj.cloud.points])
         cands = self.candidates(obj, up)
         kept = self._feasible(cands, obj, obstacles, up, offset, view_dir)
         if not kept and not any(c.source == "geometric" for c in cands):
@@ -141,6 +143,11 @@ class GraspStage:
             # still graspable, so try model-free ones, from the completed shape (a partial
             # view's extents underestimate the width)
             kept = self._feasible(self._geometric(own, up), obj, obstacles, up, offset, view_dir)
+        if not kept and obj.fit is not None:
+            # the completed shape may be the wrong category's (a cup fitted as a bowl is too
+            # wide for the stroke): what was seen of it is the last resort
+            seen = self._geometric(obj.cloud.points, up)
+            kept = self._feasible(seen, obj, obstacles, up, offset, view_dir)
         kept.sort(key=lambda c: -c.score)
         return kept[: self.config.max_grasps]
 
@@ -155,13 +162,20 @@ class GraspStage:
     ) -> list[Candidate]:
         """The candidates that keep off the table and the obstacles, scored."""
         placed: list[Candidate] = []
+        own = (
+            obj.cloud.points
+            if obj.fit is None
+            else np.vstack([obj.cloud.points, obj.fit.completed])
+        )
         for cand in cands:
-            c: Candidate | None = cand
+            c: Candidate | None = self._clear_fingers(cand, own)
+            if c is None:
+                continue
             if up is not None and offset is not None:
-                if cand.pose[:3, 2] @ up > 0.2:  # approaching from below the table
+                if c.pose[:3, 2] @ up > 0.2:  # approaching from below the table
                     continue
-                if below_plane(cand.pose, self.gripper, cand.width_m, up, offset):
-                    c = self._lifted_off_table(cand, up, offset)
+                if below_plane(c.pose, self.gripper, c.width_m, up, offset):
+                    c = self._lifted_off_table(c, up, offset)
             if c is not None:
                 placed.append(c)
         if not placed:
@@ -181,6 +195,60 @@ class GraspStage:
                 self._score(c, obj, up, view_dir, h)
                 kept.append(c)
         return kept
+
+    def _clear_fingers(
+        self, c: Candidate, seen: np.ndarray, clearance: float = 0.004
+    ) -> Candidate | None:
+        """Open and re-centre a grasp whose finger would land on the observed object: a
+        transferred grasp is as wide as the fitted shape, which can be a few millimetres
+        narrower or off-centre (a 78 mm box, 85 mm stroke). The pads then straddle everything
+        seen between and under the fingers, ``clearance`` either side. Unchanged when the
+        fingers are clear; None when the opening this needs exceeds the stroke."""
+        g = self.gripper
+        c = self._back_off_palm(c, seen, clearance)
+        if c is None:
+            return None
+        local = (seen - c.pose[:3, 3]) @ c.pose[:3, :3]  # (P, 3) in the grasp frame
+        boxes = g.boxes(c.width_m)
+        hit = [
+            np.all(np.abs(local - boxes[n].centre) <= boxes[n].half, axis=1).sum()
+            for n in ("finger_left", "finger_right")
+        ]
+        if max(hit) <= self.config.collision_points:
+            return c
+        finger = boxes["finger_right"]
+        slab = (
+            (np.abs(local[:, 1]) <= finger.half[1])
+            & (np.abs(local[:, 2] - finger.centre[2]) <= finger.half[2])
+            & (np.abs(local[:, 0]) <= c.width_m / 2 + g.finger_thickness_m)
+        )
+        lo, hi = local[slab, 0].min() - clearance, local[slab, 0].max() + clearance
+        if hi - lo > g.stroke_m:
+            return None
+        pose = c.pose.copy()
+        pose[:3, 3] += pose[:3, 0] * ((lo + hi) / 2)
+        parts = {**c.parts, "opened_mm": (hi - lo - c.width_m) * 1000}
+        return Candidate(pose, float(hi - lo), c.source, c.score, parts)
+
+    def _back_off_palm(self, c: Candidate, own: np.ndarray, clearance: float) -> Candidate | None:
+        """A grasp pushed so deep that the palm meets the object's top (a rim grasp on a
+        taller object than the fitted one) backs off along its approach until the palm clears
+        it, as long as the pads keep half their depth on the object; None when that is not
+        enough. Unchanged when the palm is clear."""
+        palm = self.gripper.boxes(c.width_m)["palm"]
+        local = (own - c.pose[:3, 3]) @ c.pose[:3, :3]
+        inside = np.all(np.abs(local - palm.centre) <= palm.half, axis=1)
+        if inside.sum() <= self.config.collision_points:
+            return c
+        face = palm.centre[2] + palm.half[2]  # the palm's face towards the fingers
+        back = float(face - local[inside, 2].min()) + clearance
+        if back > self.gripper.pad_depth_m / 2:
+            return None
+        pose = c.pose.copy()
+        pose[:3, 3] -= pose[:3, 2] * back
+        return Candidate(
+            pose, c.width_m, c.source, c.score, {**c.parts, "backed_off_mm": back * 1000}
+        )
 
     def _approach_clear(
         self,
