@@ -6,7 +6,8 @@ Scenes: held-out procedural instances of every bundled category plus a few other
 on a table at random yaws, rendered to RGB-D by the D435-like camera of warpgrasp.synthetic
 (640x480 and 1280x720 alternately; quantised depth, distance-scaled noise, missing edge depth).
 Each object's grasps are executed in pybullet (warpgrasp.simulation: floating Robotiq 2F-85
-geometry, 60 N per finger, friction 0.8), lifted 10 cm and held 2 s.
+geometry with coupled fingers, 60 N per finger, rubber pads of friction 1.0), lifted 10 cm and
+held 2 s; success = the object stays in the gripper (both pads on it, off the table, still).
 
     python bench/grasp_success.py [--scenes 24] [--seed 0] [--no-report]
 """
@@ -298,9 +299,11 @@ def main() -> None:
 {machine()}; pybullet API {pybullet.getAPIVersion()}; seed {args.seed}; {args.scenes} scenes of
 three objects (held-out procedural seeds from {HELD_OUT_SEED_START}, plus {", ".join(OTHER_SHAPES)}
 as objects outside the categories), 640x480 and 1280x720 frames alternately. Success = the object
-is still between the fingers after a 10 cm lift and a 2 s hold (pybullet, floating Robotiq 2F-85
-geometry, 60 N per finger, friction 0.8). An object the perception missed counts as a failure for
-every method. Rates with 95% Wilson intervals; "warped" is the pipeline's own top-ranked grasp
+stays in the gripper through a 10 cm lift and a 2 s hold: both pads still on it, off the table,
+and moving under 1 cm during the hold (pybullet with 200 solver iterations, floating Robotiq
+2F-85 geometry with coupled fingers, 60 N per finger, pad friction 1.0 with torsional friction,
+objects at the density of water). An object the perception missed (hidden behind another, or
+mostly outside the image) counts as a failure for every method. Rates with 95% Wilson intervals; "warped" is the pipeline's own top-ranked grasp
 ({geo} of {len(sources)} top-1 grasps came from the geometric fallback because no transferred grasp
 was feasible or the fit was poor); "fallback" ranks only our model-free antipodal grasps; "naive"
 closes top-down at the observed centroid across the narrow axis. Rates are over the objects a

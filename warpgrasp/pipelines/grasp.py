@@ -168,7 +168,8 @@ class GraspStage:
             else np.vstack([obj.cloud.points, obj.fit.completed])
         )
         for cand in cands:
-            c: Candidate | None = self._clear_fingers(cand, own)
+            c = self._back_off_palm(cand, own, 0.004)
+            c = self._clear_fingers(c, own) if c is not None else None
             if c is None:
                 continue
             if up is not None and offset is not None:
@@ -197,18 +198,15 @@ class GraspStage:
         return kept
 
     def _clear_fingers(
-        self, c: Candidate, seen: np.ndarray, clearance: float = 0.004
+        self, c: Candidate, own: np.ndarray, clearance: float = 0.004
     ) -> Candidate | None:
-        """Open and re-centre a grasp whose finger would land on the observed object: a
-        transferred grasp is as wide as the fitted shape, which can be a few millimetres
-        narrower or off-centre (a 78 mm box, 85 mm stroke). The pads then straddle everything
-        seen between and under the fingers, ``clearance`` either side. Unchanged when the
+        """Open and re-centre a grasp whose finger would land on the object itself (``own``:
+        its seen and completed points): a transferred grasp is as wide as the fitted shape,
+        which can be a few millimetres narrower or off-centre than what was seen. The pads
+        then straddle everything between and under the fingers, ``clearance`` either side. Unchanged when the
         fingers are clear; None when the opening this needs exceeds the stroke."""
         g = self.gripper
-        c = self._back_off_palm(c, seen, clearance)
-        if c is None:
-            return None
-        local = (seen - c.pose[:3, 3]) @ c.pose[:3, :3]  # (P, 3) in the grasp frame
+        local = (own - c.pose[:3, 3]) @ c.pose[:3, :3]  # (P, 3) in the grasp frame
         boxes = g.boxes(c.width_m)
         hit = [
             np.all(np.abs(local - boxes[n].centre) <= boxes[n].half, axis=1).sum()
