@@ -198,8 +198,11 @@ class ShapeFitter:
         obs = obs if obs.dim() == 3 else obs[None].expand(x.shape[0], -1, -1)  # (S, K, 3)
         with torch.no_grad():  # nearest model point per observed point; no gradient needed
             o32, x32 = obs.float(), x.float()  # float32 search: ~2x faster, same neighbours
-            d2 = x32.square().sum(-1)[:, None, :] - 2.0 * o32 @ x32.transpose(1, 2)
-            nn = d2.argmin(-1)  # (S, K); |obs|² is constant per row and left out
+            # |x|² - 2 o·x in one fused batched matmul; |obs|² is constant per row, left out
+            d2 = torch.baddbmm(
+                x32.square().sum(-1)[:, None, :], o32, x32.transpose(1, 2), alpha=-2.0
+            )
+            nn = d2.argmin(-1)  # (S, K)
         matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))  # (S, K, 3)
         fit = (matched - obs).square().sum(-1).mean(-1)
         size = x.square().sum(-1).amax(-1)
