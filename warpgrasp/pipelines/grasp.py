@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..models.grasping.collision import below_plane, colliding_counts
+from ..models.grasping.collision import below_plane, box_counts, colliding_counts
 from ..models.grasping.demonstration import Demonstration, transfer
 from ..models.grasping.gripper import (
     ROBOTIQ_2F85,
@@ -17,7 +17,10 @@ from ..models.grasping.gripper import (
     grasp_frame,
     points_in_box,
 )
+from .clouds import voxel_downsample
 from .shape import ShapedObject, plane_frame_extents
+
+SCENE_VOXEL_M = 0.005  # the obstacle points' spacing (the scene's, see Pipeline._scene_points)
 
 
 @dataclass
@@ -135,7 +138,11 @@ class GraspStage:
         # the object itself is an obstacle too, as fitted and as seen: where the fit is a few
         # millimetres narrower than the object, a finger would land on top of it
         own = obj.fit.completed if obj.fit is not None else obj.cloud.points
-        obstacles = np.vstack([scene_points, own, obj.cloud.points])
+        # at the scene's 5 mm voxels: the dense completed shape (~11k points) made the
+        # collision checks most of the grasp stage's time, and a point count means the same
+        # for every obstacle
+        own_voxels, _ = voxel_downsample(np.vstack([own, obj.cloud.points]), SCENE_VOXEL_M)
+        obstacles = np.vstack([scene_points, own_voxels])
         cands = self.candidates(obj, up)
         kept = self._feasible(cands, obj, obstacles, up, offset, view_dir)
         if not kept and not any(c.source == "geometric" for c in cands):
@@ -167,9 +174,26 @@ class GraspStage:
             if obj.fit is None
             else np.vstack([obj.cloud.points, obj.fit.completed])
         )
-        for cand in cands:
-            c = self._back_off_palm(cand, own, 0.004)
-            c = self._clear_fingers(c, own) if c is not None else None
+        own, _ = voxel_downsample(own, 0.002)  # fine enough to place a finger, and 3x fewer
+        limit = self.config.collision_points
+        if not cands:
+            return []
+        own_hits = box_counts(
+            np.stack([c.pose for c in cands]),
+            np.array([c.width_m for c in cands]),
+            self.gripper,
+            own,
+        )
+        for k, cand in enumerate(cands):
+            c: Candidate | None = cand
+            # most grasps clear the object itself: only the others are adjusted, one by one
+            if own_hits["palm"][k] > limit:
+                c = self._back_off_palm(cand, own, 0.004)
+            if c is not None and (
+                c is not cand
+                or max(own_hits["finger_left"][k], own_hits["finger_right"][k]) > limit
+            ):
+                c = self._clear_fingers(c, own)
             if c is None:
                 continue
             if up is not None and offset is not None:
@@ -181,7 +205,6 @@ class GraspStage:
                 placed.append(c)
         if not placed:
             return []
-        limit = self.config.collision_points
         hits = colliding_counts(
             np.stack([c.pose for c in placed]),
             np.array([c.width_m for c in placed]),

@@ -15,7 +15,7 @@ from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper
 from ..models.shape.model import ShapeModel
 from ..results import Grasp, MaskRLE, Mesh, ObjectResult, Pose, PredictOptions, PredictResult
 from .clouds import backproject, voxel_downsample
-from .grasp import GraspStage
+from .grasp import SCENE_VOXEL_M, GraspStage
 from .perception import Perception
 from .shape import ShapeStage, shaped_result
 
@@ -117,7 +117,7 @@ class Pipeline:
             pts = pts[pts @ up + offset > 0.004]
         if len(pts) == 0:
             return pts
-        centres, _ = voxel_downsample(pts, 0.005)
+        centres, _ = voxel_downsample(pts, SCENE_VOXEL_M)
         return centres
 
 

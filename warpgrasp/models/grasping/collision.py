@@ -30,25 +30,39 @@ def colliding_points(pose: np.ndarray, gripper: Gripper, width: float, points: n
 def colliding_counts(
     poses: np.ndarray, widths: np.ndarray, gripper: Gripper, points: np.ndarray
 ) -> np.ndarray:
-    """``colliding_points`` for many grasps at once: poses (C, 4, 4), widths (C,) -> (C,).
+    """``colliding_points`` for many grasps at once: poses (C, 4, 4), widths (C,) -> (C,)."""
+    counts = box_counts(poses, widths, gripper, points)
+    return np.sum(list(counts.values()), axis=0) if counts else np.zeros(len(poses), dtype=int)
+
+
+def box_counts(
+    poses: np.ndarray, widths: np.ndarray, gripper: Gripper, points: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Scene points inside each gripper box (palm, fingers) of many grasps: name -> (C,).
     All grasps in one batched pass over the points (float32): checking the candidates one by
     one was most of the grasp stage's time (measured 2x slower; a KD-tree per grasp, 1.6x)."""
     c = len(poses)
+    names = list(gripper.boxes(gripper.stroke_m))
+    empty = {n: np.zeros(c, dtype=int) for n in names}
     if c == 0 or len(points) == 0:
-        return np.zeros(c, dtype=int)
-    reach = 0.3  # no gripper box reaches further than this from its TCP
+        return empty
+    reach = 0.3  # no gripper box reaches further than this from its TCP (2F-85: 0.16 m)
     tcp = poses[:, :3, 3]
     near = np.all((points > tcp.min(0) - reach) & (points < tcp.max(0) + reach), axis=1)
     pts = points[near].astype(np.float32)
     if len(pts) == 0:
-        return np.zeros(c, dtype=int)
+        return empty
     rot = poses[:, :3, :3].astype(np.float32)
     # into each grasp frame: R^T (p - t) = p R - t R, one batched matmul
     local = pts @ rot - np.einsum("cj,cji->ci", tcp.astype(np.float32), rot)[:, None]  # (C, P, 3)
-    counts = np.zeros(c, dtype=int)
+    axes = [np.ascontiguousarray(local[..., i]) for i in range(3)]  # 3 x (C, P)
     boxes = [gripper.boxes(float(w)) for w in widths]
-    for name in boxes[0]:
-        lo = np.stack([b[name].centre - b[name].half for b in boxes]).astype(np.float32)[:, None]
-        hi = np.stack([b[name].centre + b[name].half for b in boxes]).astype(np.float32)[:, None]
-        counts += ((local >= lo) & (local <= hi)).all(axis=2).sum(1)
-    return counts
+    out = {}
+    for name in names:
+        lo = np.stack([b[name].centre - b[name].half for b in boxes]).astype(np.float32)
+        hi = np.stack([b[name].centre + b[name].half for b in boxes]).astype(np.float32)
+        inside = np.ones(local.shape[:2], dtype=bool)
+        for i in range(3):  # per axis: numpy's .all over a length-3 axis is slow
+            inside &= (axes[i] >= lo[:, i, None]) & (axes[i] <= hi[:, i, None])
+        out[name] = inside.sum(1)
+    return out
