@@ -46,7 +46,11 @@ def box_counts(
     empty = {n: np.zeros(c, dtype=int) for n in names}
     if c == 0 or len(points) == 0:
         return empty
-    reach = 0.3  # no gripper box reaches further than this from its TCP (2F-85: 0.16 m)
+    # no gripper box reaches further than this from its TCP (2F-85: 0.16 m)
+    reach = max(
+        float(np.linalg.norm(np.abs(b.centre) + b.half))
+        for b in gripper.boxes(gripper.stroke_m).values()
+    )
     tcp = poses[:, :3, 3]
     near = np.all((points > tcp.min(0) - reach) & (points < tcp.max(0) + reach), axis=1)
     pts = points[near].astype(np.float32)
