@@ -107,3 +107,27 @@ def test_an_object_cut_by_the_image_edge_is_kept_and_a_floating_one_is_not() -> 
     floating = render([SceneObject("box", lifted, box.pose)], D435_640, pose, rng)
     assert (floating.masks == 0).sum() > 2000  # in view, whole
     assert Perception()(floating.frame).objects == []
+
+
+def test_an_object_lying_flat_is_found_by_colour_and_a_sticker_is_not() -> None:
+    """A marker-sized bar lying flat 1.1 m away rises 1 cm, inside the depth noise threshold
+    there: the colour pass finds it. A coloured sticker (0.5 mm) looks as different but has no
+    height: it is not an object."""
+    import trimesh
+
+    from warpgrasp.synthetic import SceneObject, look_at, render
+
+    def flat(extents, xy):
+        mesh = trimesh.creation.box(extents=extents)
+        mesh.apply_translation([xy[0], xy[1], extents[2] / 2])
+        return SceneObject("box", mesh, np.eye(4))
+
+    rng = np.random.default_rng(3)
+    bar = flat([0.13, 0.02, 0.010], (0.0, 0.05))
+    sticker = flat([0.08, 0.05, 0.0005], (0.0, -0.12))
+    eye = np.array([0.75, 0.0, 0.8])  # about 1.1 m from the objects
+    scene = render([bar, sticker], D435_640, look_at(eye, np.array([0.0, 0.0, 0.0])), rng)
+    res = Perception()(scene.frame)
+    assert (scene.masks == 0).sum() > 300 and (scene.masks == 1).sum() > 300  # both in view
+    assert len(res.objects) == 1, [o.mask.sum() for o in res.objects]
+    assert iou(res.objects[0].mask, scene.masks == 0) > 0.6

@@ -37,6 +37,11 @@ class TabletopConfig:
     low_object_m: float = 0.02  # objects lower than this must also differ in colour from the table
     min_contrast: float = 25.0  # RGB distance between a low object and the table around it
     split_min_fraction: float = 0.2  # an image-disconnected part this large becomes its own object
+    # objects lying flat, found by colour (see _flat_objects): their median depth this much
+    # above the table around them, and this large
+    flat_min_rise_m: float = 0.0025
+    flat_min_area_m2: float = 0.0004  # 4 cm²
+    flat_max_area_m2: float = 0.06
     seed: int = 0
 
 
@@ -273,7 +278,83 @@ def segment_tabletop(
             ):
                 continue
             masks.append(mask)
+    on_table_all = _over(grid, lo, pts @ basis.T, config.table_cell_m)
+    masks += _flat_objects(frame, pts, pix, height, on_table_all, masks, config)
     out = labels.reshape(h, w)
     for i, m in enumerate(masks):
         out[m & (out < 0)] = i
     return TabletopSegmentation(plane, out, masks)
+
+
+def _flat_objects(
+    frame: RGBDFrame,
+    pts: np.ndarray,
+    pix: np.ndarray,
+    height: np.ndarray,
+    on_table: np.ndarray,
+    found: list[np.ndarray],
+    config: TabletopConfig,
+) -> list[np.ndarray]:
+    """Objects lying flat (a marker, a spoon, a phone): at a metre the depth camera lifts them
+    only a few millimetres above the table, inside its noise pixel by pixel. Found by colour
+    instead: image regions over the table that differ from the table's local colour, whose
+    depth as a whole (the median over the region) stands clear of the table around them.
+    Shadows, stains and wood grain differ in colour but not in height."""
+    h, w = frame.depth.shape
+    color = frame.color.astype(np.float32)
+    over = np.zeros(h * w, dtype=bool)
+    over[pix[on_table]] = True
+    over = over.reshape(h, w)
+    hmap = np.full(h * w, np.nan)
+    hmap[pix] = height
+    hmap = hmap.reshape(h, w)
+    table = over & (np.abs(hmap) <= config.plane_threshold_m)
+    # the table's local colour: a normalised box filter over table pixels only
+    size = max(15, (w // 20) | 1)
+    weight = ndimage.uniform_filter(table.astype(np.float32), size)
+    local = (
+        np.stack([ndimage.uniform_filter(color[..., c] * table, size) for c in range(3)], -1)
+        / np.maximum(weight, 1e-6)[..., None]
+    )
+    differs = (np.linalg.norm(color - local, axis=-1) > config.min_contrast) & (weight > 0.2)
+    differs &= over
+    if found:  # next to an object found already: its own lower part, or its shadow
+        differs &= ~ndimage.binary_dilation(np.logical_or.reduce(found), iterations=8)
+    differs = ndimage.binary_opening(differs, iterations=1)
+    comp, n = ndimage.label(differs)
+    if n == 0:
+        return []
+    z_img = np.zeros(h * w)
+    z_img[pix] = pts[:, 2]
+    z_img = z_img.reshape(h, w)
+    sizes = np.bincount(comp.ravel())
+    out = []
+    pad = 8
+    for k, box in enumerate(ndimage.find_objects(comp), start=1):
+        if box is None or sizes[k] < 30:
+            continue
+        # everything in the component's padded bounding box (the ring needs the margin)
+        ys = slice(max(0, box[0].start - pad), min(h, box[0].stop + pad))
+        xs = slice(max(0, box[1].start - pad), min(w, box[1].stop + pad))
+        region = comp[ys, xs] == k
+        hc, zc, tc = hmap[ys, xs], z_img[ys, xs], table[ys, xs]
+        hk = hc[region]
+        hk = hk[np.isfinite(hk)]
+        if len(hk) < 0.5 * region.sum():
+            continue
+        z = float(np.median(zc[region][zc[region] > 0]))
+        area = region.sum() * (z / frame.camera.fx) * (z / frame.camera.fy)  # m²
+        if not config.flat_min_area_m2 <= area <= config.flat_max_area_m2:
+            continue
+        ring = ndimage.binary_dilation(region, iterations=6) & ~ndimage.binary_dilation(
+            region, iterations=2
+        )
+        around = hc[ring & tc]
+        if len(around) < max(20, 0.6 * ring.sum()):
+            continue  # not lying on the table but at its edge (the floor beyond, a border)
+        rise = float(np.median(hk) - np.median(around))
+        if rise >= config.flat_min_rise_m and np.percentile(hk, 95) < config.low_object_m:
+            mask = np.zeros((h, w), dtype=bool)
+            mask[ys, xs] = ndimage.binary_fill_holes(ndimage.binary_closing(region, iterations=2))
+            out.append(mask)
+    return out
