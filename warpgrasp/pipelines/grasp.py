@@ -73,6 +73,11 @@ def geometric_grasps(
     return out
 
 
+def _poses_widths(cands: list[Candidate]) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates' poses (C, 4, 4) and widths (C,), for the batched checks."""
+    return np.stack([c.pose for c in cands]), np.array([c.width_m for c in cands])
+
+
 class GraspStage:
     def __init__(
         self,
@@ -137,24 +142,27 @@ class GraspStage:
         frame), other objects included; the object's own completed shape is checked too."""
         # the object itself is an obstacle too, as fitted and as seen: where the fit is a few
         # millimetres narrower than the object, a finger would land on top of it
-        own = obj.fit.completed if obj.fit is not None else obj.cloud.points
+        seen = obj.cloud.points
+        own = seen if obj.fit is None else np.vstack([seen, obj.fit.completed])
         # at the scene's 5 mm voxels: the dense completed shape (~11k points) made the
         # collision checks most of the grasp stage's time, and a point count means the same
-        # for every obstacle
-        own_voxels, _ = voxel_downsample(np.vstack([own, obj.cloud.points]), SCENE_VOXEL_M)
-        obstacles = np.vstack([scene_points, own_voxels])
+        # for every obstacle; at 2 mm to place a finger against the object itself
+        obstacles = np.vstack([scene_points, voxel_downsample(own, SCENE_VOXEL_M)[0]])
+        own_fine = voxel_downsample(own, 0.002)[0]
         cands = self.candidates(obj, up)
-        kept = self._feasible(cands, obj, obstacles, up, offset, view_dir)
+        kept = self._feasible(cands, obj, obstacles, own_fine, up, offset, view_dir)
         if not kept and not any(c.source == "geometric" for c in cands):
             # every transferred grasp is blocked here (a neighbour, the table): the object is
             # still graspable, so try model-free ones, from the completed shape (a partial
             # view's extents underestimate the width)
-            kept = self._feasible(self._geometric(own, up), obj, obstacles, up, offset, view_dir)
+            completed = obj.fit.completed if obj.fit is not None else seen
+            geometric = self._geometric(completed, up)
+            kept = self._feasible(geometric, obj, obstacles, own_fine, up, offset, view_dir)
         if not kept and obj.fit is not None:
             # the completed shape may be the wrong category's (a cup fitted as a bowl is too
             # wide for the stroke): what was seen of it is the last resort
-            seen = self._geometric(obj.cloud.points, up)
-            kept = self._feasible(seen, obj, obstacles, up, offset, view_dir)
+            from_seen = self._geometric(seen, up)
+            kept = self._feasible(from_seen, obj, obstacles, own_fine, up, offset, view_dir)
         kept.sort(key=lambda c: -c.score)
         return kept[: self.config.max_grasps]
 
@@ -163,27 +171,18 @@ class GraspStage:
         cands: list[Candidate],
         obj: ShapedObject,
         obstacles: np.ndarray,
+        own: np.ndarray,
         up: np.ndarray | None,
         offset: float | None,
         view_dir: np.ndarray | None,
     ) -> list[Candidate]:
-        """The candidates that keep off the table and the obstacles, scored."""
-        placed: list[Candidate] = []
-        own = (
-            obj.cloud.points
-            if obj.fit is None
-            else np.vstack([obj.cloud.points, obj.fit.completed])
-        )
-        own, _ = voxel_downsample(own, 0.002)  # fine enough to place a finger, and 3x fewer
-        limit = self.config.collision_points
+        """The candidates that keep off the table and the obstacles (``own``: the object's
+        own points, which a grasp may be adjusted to clear), scored."""
         if not cands:
             return []
-        own_hits = box_counts(
-            np.stack([c.pose for c in cands]),
-            np.array([c.width_m for c in cands]),
-            self.gripper,
-            own,
-        )
+        limit = self.config.collision_points
+        own_hits = box_counts(*_poses_widths(cands), self.gripper, own)
+        placed: list[Candidate] = []
         for k, cand in enumerate(cands):
             c: Candidate | None = cand
             # most grasps clear the object itself: only the others are adjusted, one by one
@@ -205,12 +204,7 @@ class GraspStage:
                 placed.append(c)
         if not placed:
             return []
-        hits = colliding_counts(
-            np.stack([c.pose for c in placed]),
-            np.array([c.width_m for c in placed]),
-            self.gripper,
-            obstacles,
-        )
+        hits = colliding_counts(*_poses_widths(placed), self.gripper, obstacles)
         free = [(c, int(h)) for c, h in zip(placed, hits, strict=True) if h <= limit]
         clear = self._approach_clear([c for c, _ in free], obstacles, up, offset)
         kept = []
