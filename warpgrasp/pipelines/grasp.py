@@ -220,8 +220,9 @@ class GraspStage:
         """Open and re-centre a grasp whose finger would land on the object itself (``own``:
         its seen and completed points): a transferred grasp is as wide as the fitted shape,
         which can be a few millimetres narrower or off-centre than what was seen. The pads
-        then straddle everything between and under the fingers, ``clearance`` either side. Unchanged when the
-        fingers are clear; None when the opening this needs exceeds the stroke."""
+        then straddle everything between and under the fingers, ``clearance`` either side.
+        Unchanged when the fingers are clear; None when the opening this needs exceeds the
+        stroke."""
         g = self.gripper
         local = (own - c.pose[:3, 3]) @ c.pose[:3, :3]  # (P, 3) in the grasp frame
         boxes = g.boxes(c.width_m)
