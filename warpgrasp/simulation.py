@@ -171,7 +171,7 @@ class GraspSimulator:
                 mass, shape, basePosition=[*com[:2], com[2] + 0.001], physicsClientId=c
             )
             # Bullet multiplies the two bodies' coefficients of a contact: the object's spinning
-            # friction of 1 leaves the pad's torsional friction as it is (the table has none).
+            # and rolling friction of 1 leave the pad's as they are (the table has none).
             pb.changeDynamics(
                 body, -1, lateralFriction=cfg.friction, spinningFriction=1.0, rollingFriction=1.0,
                 physicsClientId=c,

@@ -224,14 +224,11 @@ class GraspStage:
         Unchanged when the fingers are clear; None when the opening this needs exceeds the
         stroke."""
         g = self.gripper
-        local = (own - c.pose[:3, 3]) @ c.pose[:3, :3]  # (P, 3) in the grasp frame
         boxes = g.boxes(c.width_m)
-        hit = [
-            np.all(np.abs(local - boxes[n].centre) <= boxes[n].half, axis=1).sum()
-            for n in ("finger_left", "finger_right")
-        ]
+        hit = [points_in_box(own, c.pose, boxes[n]).sum() for n in ("finger_left", "finger_right")]
         if max(hit) <= self.config.collision_points:
             return c
+        local = (own - c.pose[:3, 3]) @ c.pose[:3, :3]  # (P, 3) in the grasp frame
         finger = boxes["finger_right"]
         slab = (
             (np.abs(local[:, 1]) <= finger.half[1])
@@ -252,12 +249,12 @@ class GraspStage:
         it, as long as the pads keep half their depth on the object; None when that is not
         enough. Unchanged when the palm is clear."""
         palm = self.gripper.boxes(c.width_m)["palm"]
-        local = (own - c.pose[:3, 3]) @ c.pose[:3, :3]
-        inside = np.all(np.abs(local - palm.centre) <= palm.half, axis=1)
+        inside = points_in_box(own, c.pose, palm)
         if inside.sum() <= self.config.collision_points:
             return c
+        depth = (own[inside] - c.pose[:3, 3]) @ c.pose[:3, 2]  # along the approach
         face = palm.centre[2] + palm.half[2]  # the palm's face towards the fingers
-        back = float(face - local[inside, 2].min()) + clearance
+        back = float(face - depth.min()) + clearance
         if back > self.gripper.pad_depth_m / 2:
             return None
         pose = c.pose.copy()

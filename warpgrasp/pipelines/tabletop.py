@@ -215,7 +215,7 @@ def _base_out_of_view(
 def segment_tabletop(
     frame: RGBDFrame, config: TabletopConfig = TabletopConfig()
 ) -> TabletopSegmentation:
-    """Object masks of everything standing on the support plane."""
+    """Object masks of everything standing (or lying flat) on the support plane."""
     h, w = frame.depth.shape
     depth = frame.depth_m
     depth = np.where(depth <= config.max_depth_m, depth, 0.0)
@@ -237,11 +237,32 @@ def segment_tabletop(
     # Near the table for clustering; each cluster must then stand on the table (below). A tall
     # object at the far edge of the view hides all the table around and under it, so its own
     # points need not lie over table seen in this frame; its base does.
-    on_table = _over(grid, lo, pts[cand] @ basis.T, config.table_cell_m)
-    reach = _over(grid, lo, pts[cand] @ basis.T, config.table_cell_m, config.object_reach_m)
-    cand, on_table = cand[reach], on_table[reach]
+    planar = pts @ basis.T
+    over_table = _over(grid, lo, planar, config.table_cell_m)
+    cand = cand[_over(grid, lo, planar[cand], config.table_cell_m, config.object_reach_m)]
+    masks = _standing_objects(frame, pts, pix, height, cand, over_table[cand], plane, config)
+    masks += _flat_objects(frame, pts, pix, height, over_table, masks, config)
+    out = labels.reshape(h, w)
+    for i, m in enumerate(masks):
+        out[m & (out < 0)] = i
+    return TabletopSegmentation(plane, out, masks)
+
+
+def _standing_objects(
+    frame: RGBDFrame,
+    pts: np.ndarray,
+    pix: np.ndarray,
+    height: np.ndarray,
+    cand: np.ndarray,
+    on_table: np.ndarray,
+    plane: SupportPlane,
+    config: TabletopConfig,
+) -> list[np.ndarray]:
+    """Masks of the clusters of candidate points ``cand`` (indices into ``pts``; ``on_table``:
+    which of them lie over the table) that stand on the table."""
     if len(cand) == 0:
-        return TabletopSegmentation(plane, labels.reshape(h, w), [])
+        return []
+    h, w = frame.depth.shape
     centres, inverse = voxel_downsample(pts[cand], config.voxel_m)
     vox_labels = dbscan_labels(centres, config.eps_m, 5)
     point_labels = vox_labels[inverse]
@@ -278,12 +299,7 @@ def segment_tabletop(
             ):
                 continue
             masks.append(mask)
-    on_table_all = _over(grid, lo, pts @ basis.T, config.table_cell_m)
-    masks += _flat_objects(frame, pts, pix, height, on_table_all, masks, config)
-    out = labels.reshape(h, w)
-    for i, m in enumerate(masks):
-        out[m & (out < 0)] = i
-    return TabletopSegmentation(plane, out, masks)
+    return masks
 
 
 def _flat_objects(

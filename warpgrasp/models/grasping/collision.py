@@ -42,15 +42,13 @@ def box_counts(
     All grasps in one batched pass over the points (float32): checking the candidates one by
     one was most of the grasp stage's time (measured 2x slower; a KD-tree per grasp, 1.6x)."""
     c = len(poses)
-    names = list(gripper.boxes(gripper.stroke_m))
+    open_boxes = gripper.boxes(gripper.stroke_m)
+    names = list(open_boxes)
     empty = {n: np.zeros(c, dtype=int) for n in names}
     if c == 0 or len(points) == 0:
         return empty
     # no gripper box reaches further than this from its TCP (2F-85: 0.16 m)
-    reach = max(
-        float(np.linalg.norm(np.abs(b.centre) + b.half))
-        for b in gripper.boxes(gripper.stroke_m).values()
-    )
+    reach = max(float(np.linalg.norm(np.abs(b.centre) + b.half)) for b in open_boxes.values())
     tcp = poses[:, :3, 3]
     near = np.all((points > tcp.min(0) - reach) & (points < tcp.max(0) + reach), axis=1)
     pts = points[near].astype(np.float32)
