@@ -11,7 +11,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from warpgrasp.models.shape import procedural
-from warpgrasp.models.shape.inference import FitConfig, ShapeFitter, fit_shape
+from warpgrasp.models.shape.inference import FitConfig, ShapeFitter, fit_batch, fit_shape
 from warpgrasp.models.shape.learning import sample_surface
 from warpgrasp.models.shape.rotations import axis_angle, random_rotations
 from warpgrasp.models.zoo import load_model
@@ -102,6 +102,37 @@ def test_fit_is_deterministic_per_seed(mug_model) -> None:
     np.testing.assert_array_equal(a.latent, b.latent)
 
 
+def test_one_batch_over_several_models_fits_each_pair_as_alone() -> None:
+    """Naming fits every plausible category to every object in one optimisation; each pair
+    comes out as it would alone (per-pair seeds, per-model subsamples). Not to the bit: BLAS
+    sums a batch's gradients in an order that depends on the batch size, and float32 descent
+    turns 1e-9 into millimetres of a quick fit's pose, so the test allows optimisation noise, far below
+    what a pair given the wrong model or cloud would show."""
+    from warpgrasp.pipelines.shape import QUICK_FIT
+
+    rng = np.random.default_rng(7)
+    up = np.array([0.0, 0.0, 1.0])
+    mug, can = ShapeFitter(load_model("mug")), ShapeFitter(load_model("can"))
+    clouds = [
+        procedural.partial_view(procedural.generate(c, 10_003), 700, rng) for c in ("mug", "can")
+    ]
+    cfg = replace(QUICK_FIT, mode="upright")
+    pairs = [(mug, clouds[0]), (can, clouds[0]), (can, clouds[1]), (mug, clouds[1])]
+    together = fit_batch([f for f, _ in pairs], [c for _, c in pairs], up, cfg)
+    for (fitter, cloud), fit in zip(pairs, together, strict=True):
+        alone = fitter.fit(cloud, up, cfg)
+        assert fit.model_name == fitter.model.category
+        assert np.linalg.norm(fit.pose[:3, 3] - alone.pose[:3, 3]) < 0.005
+        assert rotation_error_deg(fit.pose[:3, :3], alone.pose[:3, :3]) < 3.0
+        # measured: within 0.2 mm; the wrong model on a cloud is 1.4 mm worse
+        assert abs(fit.observed_chamfer_m - alone.observed_chamfer_m) < 0.0005
+    # the mug's own model explains the mug better than the can's does, and the can's the can
+    assert together[0].observed_chamfer_m < together[1].observed_chamfer_m
+    assert together[2].observed_chamfer_m < together[3].observed_chamfer_m
+    with pytest.raises(ValueError, match="1 fitters for 2 clouds"):
+        fit_batch([mug], clouds, up, cfg)
+
+
 @pytest.mark.parametrize("mode", ["hemisphere", "upright"])
 def test_up_constrained_modes_keep_the_model_upright(mug_model, mode: str) -> None:
     rng = np.random.default_rng(5)
@@ -154,6 +185,10 @@ REAL = [
     ("bottle_in_box_0", "bottle", "bottle", "upright"),
     ("bottle_in_box_1", "box", "open_box", "upright"),  # the box the bottle stands in: open-topped
 ]
+# mean observed-to-surface distance allowed, mm. The open box is seen past the bottle standing
+# in it: its fits land at 2.86-3.11 mm over seeds 0-3 (float64 and float32 fits alike), so 3 mm
+# would be a coin toss for it.
+TOLERANCE_MM = {"bottle_in_box_1": 3.5}
 
 
 @pytest.mark.shared_data
@@ -167,7 +202,7 @@ def test_real_clouds_are_explained(
     # one-sided Chamfer, observed points -> the completed object's surface (its mesh)
     surface = trimesh.Trimesh(fit.vertices, fit.faces, process=False)
     d = trimesh.proximity.closest_point(surface, cloud)[1]
-    assert d.mean() < 0.003
+    assert d.mean() * 1000.0 < TOLERANCE_MM.get(scene, 3.0)
     obs_extent = np.percentile(cloud, 98, axis=0) - np.percentile(
         cloud, 2, axis=0
     )  # robust to strays

@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
-from ..models.shape.inference import FitConfig, Mode, ShapeFit, ShapeFitter
+from ..models.shape.inference import FitConfig, Mode, ShapeFit, ShapeFitter, fit_batch
 from ..models.shape.model import ShapeModel
 from ..results import FitInfo, Mesh, ObjectResult, Pose
 from .clouds import ObjectCloud
@@ -153,22 +153,22 @@ class ShapeStage:
         config: FitConfig,
         init: dict[tuple[int, str], ShapeFit] | None = None,
     ) -> dict[tuple[int, str], ShapeFit]:
-        """Run (object index, category) fits, batched per category model; jobs found in
-        ``init`` refine that fit, the others search from scratch."""
+        """Run (object index, category) fits, all categories in one batched optimisation; jobs
+        found in ``init`` refine that fit, the others search from scratch."""
         out: dict[tuple[int, str], ShapeFit] = {}
         init = init or {}
-        for cat in dict.fromkeys(c for _, c in jobs):
-            for warm in (False, True):
-                idx = [i for i, c in jobs if c == cat and ((i, c) in init) == warm]
-                if not idx:
-                    continue
-                fits = self.fitters[cat].fit_many(
-                    [objects[i].points for i in idx],
-                    up,
-                    config,
-                    [init[(i, cat)] for i in idx] if warm else None,
-                )
-                out.update({(i, cat): fit for i, fit in zip(idx, fits, strict=True)})
+        for warm in (False, True):
+            mine = [(i, c) for i, c in jobs if ((i, c) in init) == warm]
+            if not mine:
+                continue
+            fits = fit_batch(
+                [self.fitters[c] for _, c in mine],
+                [objects[i].points for i, _ in mine],
+                up,
+                config,
+                [init[j] for j in mine] if warm else None,
+            )
+            out.update(zip(mine, fits, strict=True))
         return out
 
     def shape_many(

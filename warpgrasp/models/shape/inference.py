@@ -14,7 +14,9 @@ model point, plus ``beta · max |X|²`` against growing — with these changes, 
 * starts are spread evenly (the 24 axis permutations of the cloud's principal frame, or yaws
   about the known up axis) rather than drawn at random, and losing starts are dropped by
   successive halving;
-* coarse-to-fine: few points while many starts are alive, more for the survivors.
+* coarse-to-fine: few points while many starts are alive, more for the survivors;
+* ``fit_batch`` runs many (model, cloud) pairs in one optimisation, so naming an object by
+  fitting every plausible category costs one set of steps, not one per category.
 """
 
 from __future__ import annotations
@@ -128,23 +130,77 @@ def _rot_xy(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return ry @ rx
 
 
+# The fit runs in float32: centred clouds are within a metre, so float32 resolves well under a
+# micrometre, and every step moves half the bytes of float64 (measured: quick fits about 1.3x
+# faster; fitted distances within 0.3 mm of float64's, the spread between seeds).
+DTYPE = torch.float32
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a), dtype=DTYPE)
+
+
+# Distances per chunk of the nearest-neighbour search: a chunk's (rows, M) block stays in cache.
+# Measured on the 2-core Xeon (120 starts x 300 x 300): one (S, K, M) block 32 ms, chunks of
+# 2^19 distances 11 ms; at 10 x 500 x 2000, 31 ms -> 7 ms.
+NN_CHUNK = 1 << 19
+
+
+def nearest_indices(obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest x point for every obs point, per batch: (S, K, 3), (S, M, 3) ->
+    (S, K). |x|² - 2 o·x by one fused batched matmul (|o|² is constant per row), searched in
+    cache-sized chunks, and ``min`` rather than ``argmin`` (3x faster on CPU, same indices)."""
+    s, k, _ = obs.shape
+    m = x.shape[1]
+    sq = x.square().sum(-1)[:, None, :]  # (S, 1, M)
+    xt = x.transpose(1, 2)  # (S, 3, M)
+    if k * m <= NN_CHUNK:  # several whole batches per chunk
+        c = NN_CHUNK // (k * m)
+        parts = [
+            torch.baddbmm(sq[i : i + c], obs[i : i + c], xt[i : i + c], alpha=-2.0).min(-1)[1]
+            for i in range(0, s, c)
+        ]
+        return torch.cat(parts)
+    rows = max(1, NN_CHUNK // m)  # observed points per chunk, one batch at a time
+    out = torch.empty(s, k, dtype=torch.long)
+    for i in range(s):
+        for j in range(0, k, rows):
+            block = torch.addmm(sq[i], obs[i, j : j + rows], xt[i], alpha=-2.0)
+            out[i, j : j + rows] = block.min(-1)[1]
+    return out
+
+
 class _Starts:
-    """Per-start parameters and Adam state, prunable by index."""
+    """Per-start parameters, Adam state and per-start constants, prunable by index.
 
-    def __init__(self, params: dict[str, torch.Tensor], fixed: torch.Tensor):
+    ``fixed`` is the rotation a start's parameters act on: the principal-frame start for
+    so3/hemisphere, the model-up -> cloud-up alignment for upright. ``model`` indexes the model
+    a start fits, ``owner`` the cloud, ``obs`` (S, K, 3) the cloud's observed subsample."""
+
+    def __init__(
+        self,
+        params: dict[str, torch.Tensor],
+        fixed: torch.Tensor,
+        model: torch.Tensor,
+        owner: torch.Tensor,
+        obs: torch.Tensor,
+    ):
         self.params = params
-        self.fixed = fixed  # (S, 3, 3) initial rotation R_init
-        self.m = {k: torch.zeros_like(v) for k, v in params.items()}
-        self.v = {k: torch.zeros_like(v) for k, v in params.items()}
-        self.step = 0
-
-    def keep(self, idx: torch.Tensor) -> None:
-        for d in (self.params, self.m, self.v):
-            for k in d:
-                d[k] = d[k][idx].detach().clone()
-        self.fixed = self.fixed[idx]
+        self.fixed, self.model, self.owner, self.obs = fixed, model, owner, obs
         for p in self.params.values():
             p.requires_grad_(True)
+        self.m: dict[str, torch.Tensor] = {}
+        self.v: dict[str, torch.Tensor] = {}
+        self.reset_moments()
+
+    def keep(self, idx: torch.Tensor) -> None:
+        self.params = {
+            k: v[idx].detach().clone().requires_grad_(True) for k, v in self.params.items()
+        }
+        self.m = {k: v[idx] for k, v in self.m.items()}
+        self.v = {k: v[idx] for k, v in self.v.items()}
+        self.fixed, self.model = self.fixed[idx], self.model[idx]
+        self.owner, self.obs = self.owner[idx], self.obs[idx]
 
     def reset_moments(self) -> None:
         self.m = {k: torch.zeros_like(v) for k, v in self.params.items()}
@@ -160,6 +216,79 @@ class _Starts:
                 p.grad = None
 
 
+class _ModelStack:
+    """The tensors of one or more category models, stacked so that starts fitting different
+    models share every optimisation step (one step's dispatch costs about 2 ms on a CPU, as much
+    as the arithmetic of a small batch: measured 0.2 s fixed cost per refine call)."""
+
+    def __init__(self, fitters: list[ShapeFitter]):
+        self.fitters = fitters
+        self.sizes = [f.model.num_points for f in fitters]
+        n_max, l_max = max(self.sizes), max(f.model.num_components for f in fitters)
+        c = len(fitters)
+        self.canon = torch.zeros(c, n_max, 3, dtype=DTYPE)
+        self.std = torch.ones(c, l_max, dtype=DTYPE)  # padded components: zero basis, std 1
+        self.comp = torch.zeros(c, l_max, n_max, 3, dtype=DTYPE)
+        for i, f in enumerate(fitters):
+            n, lat = f.model.num_points, f.model.num_components
+            self.canon[i, :n], self.std[i, :lat], self.comp[i, :lat, :n] = f._canon, f._std, f._comp
+
+    def subsample(self, rngs: list[np.random.Generator], count: int) -> torch.Tensor:
+        """The same number of random canonical indices for every model: (C, M)."""
+        m = min(count, *self.sizes)
+        return torch.as_tensor(
+            np.stack([r.choice(n, m, replace=False) for r, n in zip(rngs, self.sizes, strict=True)])
+        )
+
+    def points(self, st: _Starts, idx: torch.Tensor, cfg: FitConfig) -> torch.Tensor:
+        """Model points at canonical indices idx (C, M) for every start: (S, M, 3). The starts
+        are grouped by model (``fit_batch`` orders them so), and each group is computed exactly
+        as a fit of that model alone would be: a pair's result does not depend on the batch."""
+        p = st.params
+        shapes = []
+        start = 0
+        for c, count in enumerate(torch.bincount(st.model, minlength=len(self.fitters)).tolist()):
+            if count == 0:
+                continue
+            zs = p["z"][start : start + count] * self.std[c]  # (S_c, L) latent in model units
+            basis = self.comp[c][:, idx[c]]  # (L, M, 3)
+            shapes.append(self.canon[c, idx[c]] + torch.einsum("sl,lmc->smc", zs, basis))
+            start += count
+        shape = shapes[0] if len(shapes) == 1 else torch.cat(shapes)
+        rot = _rotation(st, cfg)
+        return (shape * p["scale"][:, None, :]) @ rot.transpose(1, 2) + p["t"][:, None, :]
+
+    def all_points(self, st: _Starts, rot: torch.Tensor, s_i: int) -> np.ndarray:
+        """Every canonical point of start s_i's model, fitted (N, 3); ``rot``: its rotation."""
+        f = self.fitters[int(st.model[s_i])]
+        p = {k: v[s_i].detach() for k, v in st.params.items()}
+        with torch.no_grad():
+            z = p["z"][: f.model.num_components] * f._std
+            shape = f._canon + torch.einsum("l,lnc->nc", z, f._comp)
+            return ((shape * p["scale"]) @ rot.T + p["t"]).numpy().astype(np.float64)
+
+
+def _rotation(st: _Starts, cfg: FitConfig) -> torch.Tensor:
+    """Each start's rotation (S, 3, 3)."""
+    p = st.params
+    if "theta" in p:  # upright: base (model up -> cloud up) · small tilt · yaw
+        tilt = np.deg2rad(cfg.max_tilt_deg) * torch.tanh(p["tilt"])
+        return st.fixed @ _rot_xy(tilt[:, 0], tilt[:, 1]) @ _rot_z(p["theta"])
+    return gram_schmidt(p["r6"]) @ st.fixed
+
+
+def _loss(stack: _ModelStack, st: _Starts, idx: torch.Tensor, cfg: FitConfig) -> torch.Tensor:
+    """Per-start objective (S,) on each start's observed points and the model indices idx."""
+    x = stack.points(st, idx, cfg)  # (S, M, 3)
+    with torch.no_grad():  # nearest model point per observed point; no gradient needed
+        nn = nearest_indices(st.obs, x.detach())  # (S, K)
+    matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))  # (S, K, 3)
+    fit = (matched - st.obs).square().sum(-1).mean(-1)
+    size = x.square().sum(-1).amax(-1)
+    prior = st.params["z"].square().mean(-1)
+    return fit + cfg.size_weight * size + cfg.latent_prior * prior
+
+
 class ShapeFitter:
     """Fits one category model to clouds. Holds the model's tensors so repeated fits are cheap."""
 
@@ -167,101 +296,67 @@ class ShapeFitter:
         self.model = model
         self.config = config
         n = model.num_points
-        self._canon = torch.as_tensor(model.canonical_points + model.pca_mean.reshape(n, 3))
-        self._std = torch.as_tensor(np.sqrt(np.maximum(model.explained_variance, 1e-12)))
-        self._comp = torch.as_tensor(model.pca_components.reshape(-1, n, 3))  # (L, N, 3)
-
-    # --- the deformable model -------------------------------------------------------------
-    def _rotation(self, st: _Starts, up_base: torch.Tensor | None) -> torch.Tensor:
-        p = st.params
-        if "theta" in p:  # upright: base (model up -> cloud up) · small tilt · yaw
-            assert up_base is not None
-            tilt = np.deg2rad(self.config.max_tilt_deg) * torch.tanh(p["tilt"])
-            return up_base @ _rot_xy(tilt[:, 0], tilt[:, 1]) @ _rot_z(p["theta"])
-        return gram_schmidt(p["r6"]) @ st.fixed
-
-    def _points(self, st: _Starts, idx: torch.Tensor, up_base: torch.Tensor | None) -> torch.Tensor:
-        """Model points at canonical indices idx for every start: (S, M, 3)."""
-        p = st.params
-        shape = self._canon[idx] + torch.einsum(
-            "sl,lmc->smc", p["z"] * self._std, self._comp[:, idx]
-        )
-        rot = self._rotation(st, up_base)
-        return (shape * p["scale"][:, None, :]) @ rot.transpose(1, 2) + p["t"][:, None, :]
-
-    def _loss(
-        self, st: _Starts, obs: torch.Tensor, idx: torch.Tensor, up_base: torch.Tensor | None
-    ) -> torch.Tensor:
-        """Per-start objective (S,) on the observed points obs — (K, 3) shared, or (S, K, 3) one
-        set per start as in ``fit_many`` — and the model point indices idx."""
-        x = self._points(st, idx, up_base)  # (S, M, 3)
-        obs = obs if obs.dim() == 3 else obs[None].expand(x.shape[0], -1, -1)  # (S, K, 3)
-        with torch.no_grad():  # nearest model point per observed point; no gradient needed
-            o32, x32 = obs.float(), x.float()  # float32 search: ~2x faster, same neighbours
-            # |x|² - 2 o·x in one fused batched matmul; |obs|² is constant per row, left out
-            d2 = torch.baddbmm(
-                x32.square().sum(-1)[:, None, :], o32, x32.transpose(1, 2), alpha=-2.0
-            )
-            nn = d2.argmin(-1)  # (S, K)
-        matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))  # (S, K, 3)
-        fit = (matched - obs).square().sum(-1).mean(-1)
-        size = x.square().sum(-1).amax(-1)
-        prior = st.params["z"].square().mean(-1)
-        return fit + self.config.size_weight * size + self.config.latent_prior * prior
+        self._canon = _tensor(model.canonical_points + model.pca_mean.reshape(n, 3))
+        self._std = _tensor(np.sqrt(np.maximum(model.explained_variance, 1e-12)))
+        self._comp = _tensor(model.pca_components.reshape(-1, n, 3))  # (L, N, 3)
 
     # --- starts -----------------------------------------------------------------------------
     def _init_starts(
-        self, cloud: np.ndarray, up: np.ndarray | None, rng: np.random.Generator
-    ) -> tuple[_Starts, torch.Tensor | None]:
-        cfg = self.config
+        self,
+        cloud: np.ndarray,
+        up: np.ndarray | None,
+        rng: np.random.Generator,
+        cfg: FitConfig,
+        lat: int,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Parameters (latent padded to ``lat`` components) and fixed rotations of the starts."""
         s = cfg.num_starts
-        lat = self.model.num_components
         common = {
-            "z": torch.zeros(s, lat, dtype=torch.float64),
-            "scale": torch.ones(s, 3, dtype=torch.float64),
-            "t": torch.zeros(s, 3, dtype=torch.float64),
+            "z": torch.zeros(s, lat, dtype=DTYPE),
+            "scale": torch.ones(s, 3, dtype=DTYPE),
+            "t": torch.zeros(s, 3, dtype=DTYPE),
         }
         if cfg.mode == "upright":
             if up is None:
                 raise ValueError("upright mode needs the up direction (support-plane normal)")
-            base = torch.as_tensor(align_vectors(self.model.up_axis, up))
-            theta = torch.as_tensor(np.arange(s) * (2 * np.pi / s) + rng.uniform(0, 2 * np.pi / s))
-            params = {**common, "theta": theta, "tilt": torch.zeros(s, 2, dtype=torch.float64)}
-            st = _Starts(params, torch.eye(3, dtype=torch.float64).expand(s, 3, 3).clone())
-        else:
-            init = self._initial_rotations(cloud, up, s, rng)
-            r6 = torch.eye(3, dtype=torch.float64)[:2].expand(s, 2, 3).clone()
-            st = _Starts({**common, "r6": r6}, torch.as_tensor(init))
-            base = None
-        for p in st.params.values():
-            p.requires_grad_(True)
-        return st, base
+            base = _tensor(align_vectors(self.model.up_axis, up))
+            theta = _tensor(np.arange(s) * (2 * np.pi / s) + rng.uniform(0, 2 * np.pi / s))
+            params = {**common, "theta": theta, "tilt": torch.zeros(s, 2, dtype=DTYPE)}
+            return params, base.expand(s, 3, 3).clone()
+        init = self._initial_rotations(cloud, up, s, rng, cfg.mode)
+        r6 = torch.eye(3, dtype=DTYPE)[:2].expand(s, 2, 3).clone()
+        return {**common, "r6": r6}, _tensor(init)
 
     def _start_from(
-        self, st: _Starts, fit: ShapeFit, centre: np.ndarray, up_base: torch.Tensor | None
-    ) -> None:
-        """Set the (single) start to an earlier fit's parameters."""
+        self,
+        params: dict[str, torch.Tensor],
+        fixed: torch.Tensor,
+        fit: ShapeFit,
+        centre: np.ndarray,
+    ) -> torch.Tensor:
+        """Set the (single) start to an earlier fit's parameters; returns its fixed rotation."""
         with torch.no_grad():
-            st.params["z"][:] = torch.as_tensor(fit.latent) / self._std
-            st.params["scale"][:] = torch.as_tensor(fit.scale)
-            st.params["t"][:] = torch.as_tensor(fit.pose[:3, 3] - centre)
-            rot = torch.as_tensor(fit.pose[:3, :3])
-            if "theta" in st.params:  # upright: the yaw of base^T R (the small tilt restarts at 0)
-                assert up_base is not None
-                m = up_base.T @ rot
-                st.params["theta"][:] = torch.atan2(m[1, 0], m[0, 0])
-                st.params["tilt"][:] = 0.0
-            else:
-                st.fixed = rot[None].expand(len(st.fixed), 3, 3).clone()
-                st.params["r6"][:] = torch.eye(3, dtype=torch.float64)[:2]
+            lat = len(fit.latent)
+            params["z"][:] = 0.0
+            params["z"][:, :lat] = _tensor(fit.latent) / self._std
+            params["scale"][:] = _tensor(fit.scale)
+            params["t"][:] = _tensor(fit.pose[:3, 3] - centre)
+            rot = _tensor(fit.pose[:3, :3])
+            if "theta" in params:  # upright: the yaw of base^T R (the small tilt restarts at 0)
+                m = fixed[0].T @ rot
+                params["theta"][:] = torch.atan2(m[1, 0], m[0, 0])
+                params["tilt"][:] = 0.0
+                return fixed
+            params["r6"][:] = torch.eye(3, dtype=DTYPE)[:2]
+            return rot[None].expand(len(fixed), 3, 3).clone()
 
     def _initial_rotations(
-        self, cloud: np.ndarray, up: np.ndarray | None, s: int, rng: np.random.Generator
+        self, cloud: np.ndarray, up: np.ndarray | None, s: int, rng: np.random.Generator, mode: str
     ) -> np.ndarray:
         """so3: the 24 axis permutations between model and cloud principal frames (then random);
         hemisphere: random rotations that keep the model's up axis in the upper hemisphere."""
         model_frame = principal_frame(self.model.canonical_points)
-        if self.config.mode == "so3":
+        if mode == "so3":
             base = principal_frame(cloud) @ octahedral_group() @ model_frame.T  # (24, 3, 3)
             extra = random_rotations(max(0, s - len(base)), rng)
             return np.concatenate([base, extra])[:s]
@@ -290,143 +385,159 @@ class ShapeFitter:
         config: FitConfig | None = None,
         init: list[ShapeFit] | None = None,
     ) -> list[ShapeFit]:
-        """Fit several objects at once (same up direction): their starts share every step, which
-        on a CPU costs little more than one fit (each step is mostly dispatch overhead).
+        """Fit several objects at once (same up direction): their starts share every step.
 
         ``init`` (one earlier fit of this model per cloud, e.g. a quick naming fit) refines
         those instead of searching: one start per object, from its pose, scale and latent."""
-        cfg = config or self.config
-        if init is not None:
-            if len(init) != len(clouds):
-                raise ValueError(f"init has {len(init)} fits for {len(clouds)} clouds")
-            cfg = replace(cfg, starts=1, survivors=1)
-        if cfg.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
-        started = time.perf_counter()
-        pts_list, centres = [], []
-        for cloud in clouds:
-            cloud = np.asarray(cloud, dtype=np.float64)
-            if cloud.ndim != 2 or cloud.shape[1] != 3:
-                raise ValueError(f"cloud must be (N, 3), got {cloud.shape}")
-            cloud = cloud[np.isfinite(cloud).all(1)]
-            if len(cloud) < 10:
-                raise ValueError(
-                    f"cloud has {len(cloud)} finite points; need at least 10 to fit a shape"
-                )
-            centres.append(cloud.mean(0))
-            pts_list.append(cloud - centres[-1])
-        fitter = self if cfg is self.config else replace_config(self, cfg)
-        model_rng = np.random.default_rng(
-            [cfg.seed, 1]
-        )  # the same model subsamples whatever the batch
-        n = self.model.num_points
-        parts, obs_parts, owners = [], [], []
-        up_base = None
-        for b, pts in enumerate(pts_list):
-            rng = np.random.default_rng(cfg.seed)  # per object: a batched fit equals a single one
-            st_b, up_base = fitter._init_starts(pts, up, rng)
-            if init is not None:
-                fitter._start_from(st_b, init[b], centres[b], up_base)
-            k = cfg.observed_points
-            pick = rng.choice(len(pts), k, replace=len(pts) < k) if len(pts) != k else np.arange(k)
-            parts.append(st_b)
-            obs_parts.append(torch.as_tensor(pts[pick])[None].expand(len(st_b.fixed), -1, -1))
-            owners.append(torch.full((len(st_b.fixed),), b, dtype=torch.long))
-        st = _Starts(
-            {key: torch.cat([p.params[key].detach() for p in parts]) for key in parts[0].params},
-            torch.cat([p.fixed for p in parts]),
+        return fit_batch([self] * len(clouds), clouds, up, config or self.config, init)
+
+
+def fit_batch(
+    fitters: list[ShapeFitter],
+    clouds: list[np.ndarray],
+    up: np.ndarray | None,
+    config: FitConfig,
+    init: list[ShapeFit] | None = None,
+) -> list[ShapeFit]:
+    """Fit ``fitters[i]``'s model to ``clouds[i]`` for every i, all in one optimisation: the
+    same result per pair as fitting it alone, at a fraction of the dispatch cost when the pairs
+    are many (naming fits every plausible category to every object).
+
+    ``init``: one earlier fit per pair to refine (one start each) instead of searching."""
+    cfg = config
+    if len(fitters) != len(clouds):
+        raise ValueError(f"{len(fitters)} fitters for {len(clouds)} clouds")
+    if not clouds:
+        return []
+    if init is not None:
+        if len(init) != len(clouds):
+            raise ValueError(f"init has {len(init)} fits for {len(clouds)} clouds")
+        cfg = replace(cfg, starts=1, survivors=1)
+    if cfg.mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
+    models = list(dict.fromkeys(fitters))  # distinct fitters, in order of first use
+    order = sorted(range(len(fitters)), key=lambda i: models.index(fitters[i]))
+    if order != list(range(len(fitters))):  # group the pairs by model (see _ModelStack.points)
+        fits = fit_batch(
+            [fitters[i] for i in order],
+            [clouds[i] for i in order],
+            up,
+            config,
+            None if init is None else [init[i] for i in order],
         )
-        for p_ in st.params.values():
-            p_.requires_grad_(True)
-        obs = torch.cat(obs_parts)  # (S_total, K, 3)
-        owner = torch.cat(owners)
-
-        def subsample(count: int) -> torch.Tensor:
-            return torch.as_tensor(model_rng.choice(n, min(count, n), replace=False))
-
-        def prune(loss: torch.Tensor, keep_per_object: int) -> None:
-            nonlocal obs, owner
-            keep = []
-            for b in range(len(pts_list)):
-                mine = torch.nonzero(owner == b).ravel()
-                keep.append(mine[torch.argsort(loss.detach()[mine])[:keep_per_object]])
-            idx = torch.cat(keep)
-            st.keep(idx)
-            obs, owner = obs[idx], owner[idx]
-
-        # coarse stage: successive halving down to `survivors` per object
-        starts = cfg.num_starts
-        halvings = max(0, int(np.ceil(np.log2(max(1, starts / max(1, cfg.survivors))))))
-        prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
-        alive = starts
-        for step in range(1, cfg.coarse_steps + 1):
-            loss = fitter._loss(st, obs, subsample(cfg.coarse_model_points), up_base)
-            loss.sum().backward()
-            st.adam(cfg.lr)
-            if step in prune_at:
-                alive = max(cfg.survivors, (alive + 1) // 2)
-                prune(loss, alive)
-        if alive > cfg.survivors:
-            with torch.no_grad():
-                loss = fitter._loss(st, obs, subsample(cfg.coarse_model_points), up_base)
-            prune(loss, cfg.survivors)
-        # fine stage: more model points, smaller steps
-        st.reset_moments()
-        for _ in range(cfg.fine_steps):
-            fitter._loss(st, obs, subsample(cfg.fine_model_points), up_base).sum().backward()
-            st.adam(cfg.lr * 0.5)
-        # per object, choose the survivor by the objective on all points
-        with torch.no_grad():
-            full = fitter._points(st, torch.arange(n), up_base).numpy()  # (S, N, 3)
-            rot = fitter._rotation(st, up_base).numpy()
-        z_all = st.params["z"].detach()
-        results = []
-        for b, pts in enumerate(pts_list):
-            mine = torch.nonzero(owner == b).ravel().tolist()
-            scored = []
-            for s_i in mine:
-                d, _ = cKDTree(full[s_i]).query(pts)
-                z = z_all[s_i].numpy()
-                scored.append(
-                    (
-                        float(
-                            np.mean(d**2)
-                            + cfg.size_weight * np.max((full[s_i] ** 2).sum(1))
-                            + cfg.latent_prior * np.mean(z**2)
-                        ),
-                        s_i,
-                        float(d.mean()),
-                    )
-                )
-            loss_b, best, mean_d = min(scored)
-            pose = np.eye(4)
-            pose[:3, :3] = rot[best]
-            pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]
-            completed = full[best] + centres[b]
-            results.append(
-                ShapeFit(
-                    pose=pose,
-                    scale=st.params["scale"][best].detach().numpy().copy(),
-                    latent=(z_all[best] * self._std).numpy().copy(),
-                    loss=loss_b,
-                    observed_chamfer_m=mean_d,
-                    completed=completed,
-                    vertices=completed[: self.model.num_vertices],
-                    faces=self.model.faces,
-                    seconds=(time.perf_counter() - started) / len(pts_list),
-                    model_name=self.model.category,
-                    mode=cfg.mode,
-                )
+        out: list[ShapeFit | None] = [None] * len(fits)
+        for i, fit in zip(order, fits, strict=True):
+            out[i] = fit
+        return [f for f in out if f is not None]
+    started = time.perf_counter()
+    pts_list, centres = [], []
+    for cloud in clouds:
+        cloud = np.asarray(cloud, dtype=np.float64)
+        if cloud.ndim != 2 or cloud.shape[1] != 3:
+            raise ValueError(f"cloud must be (N, 3), got {cloud.shape}")
+        cloud = cloud[np.isfinite(cloud).all(1)]
+        if len(cloud) < 10:
+            raise ValueError(
+                f"cloud has {len(cloud)} finite points; need at least 10 to fit a shape"
             )
-        return results
+        centres.append(cloud.mean(0))
+        pts_list.append(cloud - centres[-1])
+    stack = _ModelStack(models)
+    which = [models.index(f) for f in fitters]
+    lat = stack.std.shape[1]
+    # per model, the same subsamples whatever else is in the batch
+    model_rngs = [np.random.default_rng([cfg.seed, 1]) for _ in models]
+    parts: list[tuple[dict[str, torch.Tensor], torch.Tensor]] = []
+    obs_parts, owners, kinds = [], [], []
+    for b, pts in enumerate(pts_list):
+        rng = np.random.default_rng(cfg.seed)  # per pair: a batched fit equals a single one
+        fitter = fitters[b]
+        params, fixed = fitter._init_starts(pts, up, rng, cfg, lat)
+        if init is not None:
+            fixed = fitter._start_from(params, fixed, init[b], centres[b])
+        k = cfg.observed_points
+        pick = rng.choice(len(pts), k, replace=len(pts) < k) if len(pts) != k else np.arange(k)
+        s_b = len(fixed)
+        parts.append((params, fixed))
+        obs_parts.append(_tensor(pts[pick])[None].expand(s_b, -1, -1))
+        owners.append(torch.full((s_b,), b, dtype=torch.long))
+        kinds.append(torch.full((s_b,), which[b], dtype=torch.long))
+    st = _Starts(
+        {key: torch.cat([p[key] for p, _ in parts]) for key in parts[0][0]},
+        torch.cat([f for _, f in parts]),
+        torch.cat(kinds),
+        torch.cat(owners),
+        torch.cat(obs_parts),
+    )
 
+    def prune(loss: torch.Tensor, keep_per_object: int) -> None:
+        keep = []
+        for b in range(len(pts_list)):
+            mine = torch.nonzero(st.owner == b).ravel()
+            keep.append(mine[torch.argsort(loss.detach()[mine])[:keep_per_object]])
+        st.keep(torch.cat(keep))
 
-def replace_config(fitter: ShapeFitter, config: FitConfig) -> ShapeFitter:
-    """A fitter sharing ``fitter``'s model tensors with another config."""
-    other = object.__new__(ShapeFitter)
-    other.__dict__.update(fitter.__dict__)
-    other.config = config
-    return other
+    # coarse stage: successive halving down to `survivors` per object
+    starts = cfg.num_starts
+    halvings = max(0, int(np.ceil(np.log2(max(1, starts / max(1, cfg.survivors))))))
+    prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
+    alive = starts
+    for step in range(1, cfg.coarse_steps + 1):
+        loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg)
+        loss.sum().backward()
+        st.adam(cfg.lr)
+        if step in prune_at:
+            alive = max(cfg.survivors, (alive + 1) // 2)
+            prune(loss, alive)
+    if alive > cfg.survivors:
+        with torch.no_grad():
+            loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg)
+        prune(loss, cfg.survivors)
+    # fine stage: more model points, smaller steps
+    st.reset_moments()
+    for _ in range(cfg.fine_steps):
+        _loss(stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg).sum().backward()
+        st.adam(cfg.lr * 0.5)
+    # per object, choose the survivor by the objective on all points
+    with torch.no_grad():
+        rot = _rotation(st, cfg)
+    results = []
+    for b, pts in enumerate(pts_list):
+        model = fitters[b].model
+        scored = []
+        for s_i in torch.nonzero(st.owner == b).ravel().tolist():
+            full = stack.all_points(st, rot[s_i], s_i)
+            d, _ = cKDTree(full).query(pts)
+            z = st.params["z"][s_i].detach().numpy().astype(np.float64)
+            objective = (
+                np.mean(d**2)
+                + cfg.size_weight * np.max((full**2).sum(1))
+                + cfg.latent_prior * np.mean(z**2)
+            )
+            scored.append((float(objective), s_i, float(d.mean()), full))
+        loss_b, best, mean_d, full = min(scored, key=lambda x: x[0])
+        pose = np.eye(4)
+        pose[:3, :3] = rot[best].numpy()
+        pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]
+        completed = full + centres[b]
+        lat_b = model.num_components
+        z_best = st.params["z"][best, :lat_b].detach() * fitters[b]._std
+        results.append(
+            ShapeFit(
+                pose=pose,
+                scale=st.params["scale"][best].detach().numpy().astype(np.float64),
+                latent=z_best.numpy().astype(np.float64),
+                loss=loss_b,
+                observed_chamfer_m=mean_d,
+                completed=completed,
+                vertices=completed[: model.num_vertices],
+                faces=model.faces,
+                seconds=(time.perf_counter() - started) / len(pts_list),
+                model_name=model.category,
+                mode=cfg.mode,
+            )
+        )
+    return results
 
 
 def fit_shape(
