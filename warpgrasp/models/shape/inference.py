@@ -498,24 +498,26 @@ def fit_batch(
     for _ in range(cfg.fine_steps):
         _loss(stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg).sum().backward()
         st.adam(cfg.lr * 0.5)
-    # per object, choose the survivor by the objective on all points
+    # per object, the survivor with the lower objective on a fresh fine subsample; only the
+    # chosen one is scored on every point (a KD-tree of all N points per survivor was a fifth
+    # of a naming pass)
     with torch.no_grad():
         rot = _rotation(st, cfg)
+        final = _loss(stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg)
     results = []
     for b, pts in enumerate(pts_list):
         model = fitters[b].model
-        scored = []
-        for s_i in torch.nonzero(st.owner == b).ravel().tolist():
-            full = stack.all_points(st, rot[s_i], s_i)
-            d, _ = cKDTree(full).query(pts)
-            z = st.params["z"][s_i].detach().numpy().astype(np.float64)
-            objective = (
-                np.mean(d**2)
-                + cfg.size_weight * np.max((full**2).sum(1))
-                + cfg.latent_prior * np.mean(z**2)
-            )
-            scored.append((float(objective), s_i, float(d.mean()), full))
-        loss_b, best, mean_d, full = min(scored, key=lambda x: x[0])
+        mine = torch.nonzero(st.owner == b).ravel()
+        best = int(mine[torch.argmin(final[mine])])
+        full = stack.all_points(st, rot[best], best)
+        d, _ = cKDTree(full, balanced_tree=False, compact_nodes=False).query(pts)
+        z = st.params["z"][best].detach().numpy().astype(np.float64)
+        loss_b = float(
+            np.mean(d**2)
+            + cfg.size_weight * np.max((full**2).sum(1))
+            + cfg.latent_prior * np.mean(z**2)
+        )
+        mean_d = float(d.mean())
         pose = np.eye(4)
         pose[:3, :3] = rot[best].numpy()
         pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]
