@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from warpgrasp.frames import RGBDFrame
-from warpgrasp.pipelines.clouds import clean_cloud
+from warpgrasp.pipelines.clouds import CloudConfig, clean_cloud
 from warpgrasp.pipelines.perception import Perception
 from warpgrasp.synthetic import D435_640, tabletop_scene
 
@@ -28,10 +28,24 @@ def test_dbscan_cleaning_drops_planted_outliers_and_keeps_the_object() -> None:
     )  # scattered flying pixels
     speck = rng.normal(size=(40, 3)) * 0.002 + np.array([0.15, 0.0, 0.7])  # a separate speck
     pts = np.vstack([obj, far, speck])
-    keep = clean_cloud(pts, D435_640)
+    keep = np.zeros(len(pts), dtype=bool)
+    keep[clean_cloud(pts, D435_640)] = True
     n = len(obj)
     assert keep[:n].mean() > 0.95
     assert not keep[n:].any()
+
+
+def test_cleaning_caps_a_big_object_at_max_points_and_still_drops_its_outliers() -> None:
+    rng = np.random.default_rng(1)
+    # a 20 x 20 cm plate 70 cm away, 1 mm apart (40,000 points), and 30 points 2 cm above it
+    grid = np.stack(np.meshgrid(np.arange(200), np.arange(200)), -1).reshape(-1, 2) * 0.001
+    plate = np.column_stack([grid - 0.1, np.full(len(grid), 0.7)])
+    strays = np.column_stack([rng.uniform(-0.1, 0.1, (30, 2)), np.full(30, 0.68)])
+    pts = np.vstack([plate, strays])
+    keep = clean_cloud(pts, D435_640, CloudConfig(max_points=4000))
+    assert 3800 <= len(keep) <= 4000
+    assert len(np.unique(keep)) == len(keep)
+    assert (keep < len(plate)).all()
 
 
 @pytest.mark.parametrize("seed", [0, 1])

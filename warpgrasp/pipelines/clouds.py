@@ -72,8 +72,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.n
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
+    # per-axis bincount sums: several times faster than np.add.at
+    sums = np.stack([np.bincount(inverse, points[:, k], len(counts)) for k in range(3)], 1)
     return sums / counts[:, None], inverse
 
 
@@ -97,7 +97,7 @@ def remove_statistical_outliers(
         return np.ones(len(points), dtype=bool)
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(points).query(points, k=neighbours + 1)
+    d, _ = cKDTree(points).query(points, k=neighbours + 1, workers=-1)
     mean = d[:, 1:].mean(1)
     return mean <= mean.mean() + std_ratio * mean.std()
 
@@ -114,23 +114,28 @@ def clean_cloud(
     config: CloudConfig = CloudConfig(),
     rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """Boolean keep-mask (P,) for an object's raw points: the dominant DBSCAN cluster, minus
-    statistical outliers."""
-    keep = np.zeros(len(points), dtype=bool)
+    """Indices of an object's raw points to keep: the dominant DBSCAN cluster, at most
+    ``max_points`` of it drawn at random, minus statistical outliers. (Drawing before the
+    outlier test rather than after: the test is relative to the cloud's own spread, and k-NN on
+    4,000 points instead of 30,000 took the clouds stage of a 10-object frame from 0.25 s to
+    0.1 s.)"""
+    none = np.zeros(0, dtype=np.int64)
     if len(points) < config.dbscan_min_points:
-        return keep
+        return none
     voxel = config.voxel_m or auto_voxel(points, camera)
     centres, inverse = voxel_downsample(points, voxel)
     labels = dbscan_labels(
         centres, config.dbscan_eps_voxels * voxel, min(config.dbscan_min_points, len(centres))
     )
     if (labels < 0).all():
-        return keep
+        return none
     dominant = np.bincount(labels[labels >= 0]).argmax()
-    keep = labels[inverse] == dominant
+    keep = np.flatnonzero(labels[inverse] == dominant)
+    if len(keep) > config.max_points:
+        rng = rng or np.random.default_rng(0)
+        keep = np.sort(rng.choice(keep, config.max_points, replace=False))
     inl = remove_statistical_outliers(points[keep], config.outlier_neighbours, config.outlier_std)
-    keep[np.flatnonzero(keep)[~inl]] = False
-    return keep
+    return keep[inl]
 
 
 @dataclass
@@ -153,6 +158,14 @@ def mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
     return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
 
 
+def usable_depth(frame: RGBDFrame, config: CloudConfig = CloudConfig()) -> np.ndarray:
+    """Pixels whose depth can become object points (H, W) bool: in range and not flying.
+    A property of the frame, so computed once for all its masks."""
+    depth = frame.depth_m
+    in_range = (depth >= config.min_depth_m) & (depth <= config.max_depth_m)
+    return in_range & ~flying_pixels(depth, config.max_depth_jump)
+
+
 def mask_to_cloud(
     frame: RGBDFrame,
     mask: np.ndarray,
@@ -160,22 +173,30 @@ def mask_to_cloud(
     rng: np.random.Generator | None = None,
     label: str = "unknown",
     score: float = 1.0,
+    usable: np.ndarray | None = None,
 ) -> ObjectCloud | None:
-    """The clean cloud under ``mask`` (H, W) bool, or None when too little of it survives."""
+    """The clean cloud under ``mask`` (H, W) bool, or None when too little of it survives.
+    ``usable``: :func:`usable_depth` of the frame, when the caller has it already."""
     if mask.shape != frame.depth.shape:
         raise ValueError(f"mask is {mask.shape}, frame is {frame.depth.shape}")
+    if not mask.any():
+        return None
+    if usable is None:
+        usable = usable_depth(frame, config)
     depth = frame.depth_m
     in_range = (depth >= config.min_depth_m) & (depth <= config.max_depth_m)
-    m = mask & in_range
+    # erode within the mask's box (plus a margin): the same pixels as the whole image, cheaper
+    ys, xs = np.nonzero(mask)
+    pad = config.erode_px + 1
+    y0, y1 = max(0, ys.min() - pad), min(mask.shape[0], ys.max() + 1 + pad)
+    x0, x1 = max(0, xs.min() - pad), min(mask.shape[1], xs.max() + 1 + pad)
+    crop = mask[y0:y1, x0:x1] & in_range[y0:y1, x0:x1]
     if config.erode_px > 0:
-        m = ndimage.binary_erosion(m, iterations=config.erode_px, border_value=0)
-    m &= ~flying_pixels(depth, config.max_depth_jump)
+        crop = ndimage.binary_erosion(crop, iterations=config.erode_px, border_value=0)
+    m = np.zeros_like(mask)
+    m[y0:y1, x0:x1] = crop & usable[y0:y1, x0:x1]
     pts, _ = backproject(depth, frame.camera, m)
-    keep = clean_cloud(pts, frame.camera, config, rng)
-    pts = pts[keep]
+    pts = pts[clean_cloud(pts, frame.camera, config, rng)]
     if len(pts) < max(config.dbscan_min_points, config.min_object_points):
         return None
-    if len(pts) > config.max_points:
-        rng = rng or np.random.default_rng(0)
-        pts = pts[rng.choice(len(pts), config.max_points, replace=False)]
     return ObjectCloud(points=pts, mask=mask, box_xyxy=mask_box(mask), label=label, score=score)

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..frames import RGBDFrame
 from ..models.detectors.base import Detector
-from .clouds import CloudConfig, ObjectCloud, backproject, mask_to_cloud
+from .clouds import CloudConfig, ObjectCloud, backproject, mask_to_cloud, usable_depth
 from .tabletop import SupportPlane, TabletopConfig, find_support_plane, segment_tabletop
 
 
@@ -49,8 +49,9 @@ class Perception:
             timings["segment_ms"] = (time.perf_counter() - t0) * 1000
             plane = seg.plane
             objects = []
+            usable = usable_depth(frame, self.cloud_config)
             for mask in seg.masks:
-                obj = mask_to_cloud(frame, mask, self.cloud_config, rng)
+                obj = mask_to_cloud(frame, mask, self.cloud_config, rng, usable=usable)
                 if obj is not None:
                     objects.append(obj)
         else:
@@ -71,9 +72,16 @@ class Perception:
             timings["segment_ms"] = (time.perf_counter() - t1) * 1000
             objects = []
             off_table = self._off_table(frame, plane)
+            usable = usable_depth(frame, self.cloud_config)
             for mask, score, label in zip(masks, dets.scores, dets.labels, strict=True):
                 obj = mask_to_cloud(
-                    frame, mask & off_table, self.cloud_config, rng, label=label, score=float(score)
+                    frame,
+                    mask & off_table,
+                    self.cloud_config,
+                    rng,
+                    label=label,
+                    score=float(score),
+                    usable=usable,
                 )
                 if obj is not None:
                     objects.append(obj)

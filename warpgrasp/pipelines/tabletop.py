@@ -18,6 +18,9 @@ class TabletopConfig:
     plane_voxel_m: float = 0.01
     plane_threshold_m: float = 0.008
     plane_candidates: int = 3  # planes tried, largest first; the table is the nearest large one
+    # RANSAC runs on this many of the voxel centres (drawn at random), the least-squares refit
+    # on all of them: 16-19k centres at 640x480 cost 110 ms of RANSAC, 4,000 cost 25 ms
+    plane_sample: int = 4000
     min_plane_fraction: float = 0.08
     min_height_m: float = 0.006  # above the plane: an object, not table noise (near the camera)
     # depth noise grows with the square of the distance (stereo): the height threshold too
@@ -78,13 +81,17 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
     import open3d as o3d
 
     centres, _ = voxel_downsample(points, config.plane_voxel_m)
-    remaining = np.arange(len(centres))
+    sample = centres
+    if len(centres) > config.plane_sample:
+        pick = np.random.default_rng(config.seed).choice(len(centres), config.plane_sample, False)
+        sample = centres[pick]
+    remaining = np.arange(len(sample))
     best: tuple[float, SupportPlane, np.ndarray] | None = None
     o3d.utility.random.seed(config.seed)
     for _ in range(config.plane_candidates):
-        if len(remaining) < max(50, config.min_plane_fraction * len(centres)):
+        if len(remaining) < max(50, config.min_plane_fraction * len(sample)):
             break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres[remaining]))
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample[remaining]))
         (a, b, c, d), inl_list = pcd.segment_plane(config.plane_threshold_m, 3, 500)
         inl = np.asarray(inl_list)
         n = np.array([a, b, c])
@@ -92,10 +99,10 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
         n, d = n / scale, d / scale
         if d < 0:  # orient so the camera (origin) is on the positive side
             n, d = -n, -d
-        if len(inl) >= config.min_plane_fraction * len(centres):
+        if len(inl) >= config.min_plane_fraction * len(sample):
             members = remaining[inl]
             facing = abs(n[2]) > 0.3 or abs(n[1]) > 0.5  # not a wall seen edge-on
-            dist = float(np.median(np.linalg.norm(centres[members], axis=1)))
+            dist = float(np.median(np.linalg.norm(sample[members], axis=1)))
             score = len(inl) / max(dist, 0.2) ** 2  # big and near
             if facing and (best is None or score > best[0]):
                 best = (score, SupportPlane(n, float(d), len(inl)), members)
