@@ -43,7 +43,7 @@ def test_cleaning_caps_a_big_object_at_max_points_and_still_drops_its_outliers()
     strays = np.column_stack([rng.uniform(-0.1, 0.1, (30, 2)), np.full(30, 0.68)])
     pts = np.vstack([plate, strays])
     keep = clean_cloud(pts, D435_640, CloudConfig(max_points=4000))
-    assert 3800 <= len(keep) <= 4000
+    assert len(keep) == 4000
     assert len(np.unique(keep)) == len(keep)
     assert (keep < len(plate)).all()
 

@@ -9,6 +9,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..frames import CameraIntrinsics, RGBDFrame
+from ..models.shape.free_space import FreeSpace
 
 
 @dataclass(frozen=True)
@@ -114,11 +115,10 @@ def clean_cloud(
     config: CloudConfig = CloudConfig(),
     rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """Indices of an object's raw points to keep: the dominant DBSCAN cluster, at most
-    ``max_points`` of it drawn at random, minus statistical outliers. (Drawing before the
-    outlier test rather than after: the test is relative to the cloud's own spread, and k-NN on
-    4,000 points instead of 30,000 took the clouds stage of a 10-object frame from 0.25 s to
-    0.1 s.)"""
+    """Indices of an object's raw points to keep: the dominant DBSCAN cluster minus
+    statistical outliers, at most ``max_points`` of them drawn at random. (The outlier test
+    runs on every point of the cluster: on a 4,000-point draw it was faster, but grasp success
+    fell from 92% to 86% on the simulated scenes.)"""
     none = np.zeros(0, dtype=np.int64)
     if len(points) < config.dbscan_min_points:
         return none
@@ -131,22 +131,54 @@ def clean_cloud(
         return none
     dominant = np.bincount(labels[labels >= 0]).argmax()
     keep = np.flatnonzero(labels[inverse] == dominant)
+    inl = remove_statistical_outliers(points[keep], config.outlier_neighbours, config.outlier_std)
+    keep = keep[inl]
     if len(keep) > config.max_points:
         rng = rng or np.random.default_rng(0)
-        keep = np.sort(rng.choice(keep, config.max_points, replace=False))
-    inl = remove_statistical_outliers(points[keep], config.outlier_neighbours, config.outlier_std)
-    return keep[inl]
+        keep = keep[rng.choice(len(keep), config.max_points, replace=False)]
+    return keep
+
+
+def free_space(
+    frame: RGBDFrame,
+    mask: np.ndarray,
+    points: np.ndarray,
+    margin_px: int = 40,
+    dilate_px: int = 3,
+    occluder_m: float = 0.01,
+) -> FreeSpace:
+    """The :class:`FreeSpace` of an object seen under ``mask`` with clean ``points`` (P, 3).
+    The mask is dilated by a few pixels (edge pixels lose depth); a pixel whose depth is more
+    than ``occluder_m`` nearer than the object's near side (5th percentile) may hide it."""
+    h, w = mask.shape
+    ys, xs = np.nonzero(mask)
+    # the crop may reach past the image: what the camera did not see is allowed
+    y0, y1 = ys.min() - margin_px, ys.max() + 1 + margin_px
+    x0, x1 = xs.min() - margin_px, xs.max() + 1 + margin_px
+    iy0, iy1, ix0, ix1 = max(0, y0), min(h, y1), max(0, x0), min(w, x1)
+    depth = frame.depth_m[iy0:iy1, ix0:ix1]
+    near = float(np.percentile(points[:, 2], 5)) if len(points) else 0.0
+    inside = ndimage.binary_dilation(mask[iy0:iy1, ix0:ix1], iterations=dilate_px)
+    inside |= depth <= 0
+    inside |= depth < near - occluder_m
+    allowed = np.ones((y1 - y0, x1 - x0), dtype=bool)
+    allowed[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0] = inside
+    dist = ndimage.distance_transform_edt(~allowed).astype(np.float32)
+    cam = frame.camera
+    return FreeSpace(dist, int(x0), int(y0), cam.fx, cam.fy, cam.cx, cam.cy, w, h)
 
 
 @dataclass
 class ObjectCloud:
-    """One object's observation: its clean cloud (camera frame), 2-D mask and box."""
+    """One object's observation: its clean cloud (camera frame), 2-D mask and box, and where
+    the frame shows its surface cannot be (None when the cloud came without a frame)."""
 
     points: np.ndarray  # (P, 3) metres, camera frame
     mask: np.ndarray  # (H, W) bool
     box_xyxy: tuple[float, float, float, float]
     label: str = "unknown"
     score: float = 1.0
+    free_space: FreeSpace | None = None
 
     @property
     def num_points(self) -> int:
@@ -199,4 +231,11 @@ def mask_to_cloud(
     pts = pts[clean_cloud(pts, frame.camera, config, rng)]
     if len(pts) < max(config.dbscan_min_points, config.min_object_points):
         return None
-    return ObjectCloud(points=pts, mask=mask, box_xyxy=mask_box(mask), label=label, score=score)
+    return ObjectCloud(
+        points=pts,
+        mask=mask,
+        box_xyxy=mask_box(mask),
+        label=label,
+        score=score,
+        free_space=free_space(frame, mask, pts),
+    )

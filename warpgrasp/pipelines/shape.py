@@ -167,6 +167,7 @@ class ShapeStage:
                 up,
                 config,
                 [init[j] for j in mine] if warm else None,
+                [objects[i].free_space for i, _ in mine],
             )
             out.update(zip(mine, fits, strict=True))
         return out

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from .free_space import FreeSpace, FreeSpaceBatch
 from .model import ShapeModel
 from .rotations import (
     align_vectors,
@@ -62,6 +63,9 @@ class FitConfig:
     size_weight: float = 3e-4
     latent_prior: float = 1e-4  # weight of mean(z²) with z the latent in standard deviations
     max_tilt_deg: float = 10.0  # upright mode: tilt allowed away from the up axis
+    # weight of the mean squared reach of model points into the frame's free space (clouds that
+    # come with one, see FreeSpace): pins the hidden extent of what was seen past
+    free_space_weight: float = 0.3
     seed: int = 0
 
     @property
@@ -277,9 +281,26 @@ def _rotation(st: _Starts, cfg: FitConfig) -> torch.Tensor:
     return gram_schmidt(p["r6"]) @ st.fixed
 
 
-def _loss(stack: _ModelStack, st: _Starts, idx: torch.Tensor, cfg: FitConfig) -> torch.Tensor:
-    """Per-start objective (S,) on each start's observed points and the model indices idx."""
+def _loss(
+    stack: _ModelStack,
+    st: _Starts,
+    idx: torch.Tensor,
+    cfg: FitConfig,
+    free: FreeSpaceBatch | None = None,
+    centres: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Per-start objective (S,) on each start's observed points and the model indices idx;
+    ``free`` with the clouds' ``centres`` (B, 3) adds the free-space term."""
     x = stack.points(st, idx, cfg)  # (S, M, 3)
+    out = _fit_terms(x, st, cfg)
+    if free is not None and centres is not None and free.any and cfg.free_space_weight > 0:
+        reach = free.penalty(x + centres[st.owner][:, None, :], st.owner)  # (S, M)
+        out = out + cfg.free_space_weight * reach.mean(-1)
+    return out
+
+
+def _fit_terms(x: torch.Tensor, st: _Starts, cfg: FitConfig) -> torch.Tensor:
+    """The paper's objective per start (S,): observed -> nearest model point, size, prior."""
     with torch.no_grad():  # nearest model point per observed point; no gradient needed
         nn = nearest_indices(st.obs, x.detach())  # (S, K)
     matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))  # (S, K, 3)
@@ -398,12 +419,14 @@ def fit_batch(
     up: np.ndarray | None,
     config: FitConfig,
     init: list[ShapeFit] | None = None,
+    free_space: list[FreeSpace | None] | None = None,
 ) -> list[ShapeFit]:
     """Fit ``fitters[i]``'s model to ``clouds[i]`` for every i, all in one optimisation: the
     same result per pair as fitting it alone, at a fraction of the dispatch cost when the pairs
     are many (naming fits every plausible category to every object).
 
-    ``init``: one earlier fit per pair to refine (one start each) instead of searching."""
+    ``init``: one earlier fit per pair to refine (one start each) instead of searching.
+    ``free_space``: per pair, where the frame shows the cloud's object cannot be (or None)."""
     cfg = config
     if len(fitters) != len(clouds):
         raise ValueError(f"{len(fitters)} fitters for {len(clouds)} clouds")
@@ -413,6 +436,8 @@ def fit_batch(
         if len(init) != len(clouds):
             raise ValueError(f"init has {len(init)} fits for {len(clouds)} clouds")
         cfg = replace(cfg, starts=1, survivors=1)
+    if free_space is not None and len(free_space) != len(clouds):
+        raise ValueError(f"free_space has {len(free_space)} entries for {len(clouds)} clouds")
     if cfg.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
     models = list(dict.fromkeys(fitters))  # distinct fitters, in order of first use
@@ -424,6 +449,7 @@ def fit_batch(
             up,
             config,
             None if init is None else [init[i] for i in order],
+            None if free_space is None else [free_space[i] for i in order],
         )
         out: list[ShapeFit | None] = [None] * len(fits)
         for i, fit in zip(order, fits, strict=True):
@@ -470,6 +496,9 @@ def fit_batch(
         torch.cat(obs_parts),
     )
 
+    free = FreeSpaceBatch(free_space, DTYPE) if free_space is not None else None
+    extra = (free, _tensor(np.stack(centres)))
+
     def prune(loss: torch.Tensor, keep_per_object: int) -> None:
         keep = []
         for b in range(len(pts_list)):
@@ -483,7 +512,7 @@ def fit_batch(
     prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
     alive = starts
     for step in range(1, cfg.coarse_steps + 1):
-        loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg)
+        loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra)
         loss.sum().backward()
         st.adam(cfg.lr)
         if step in prune_at:
@@ -491,33 +520,36 @@ def fit_batch(
             prune(loss, alive)
     if alive > cfg.survivors:
         with torch.no_grad():
-            loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg)
+            loss = _loss(
+                stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra
+            )
         prune(loss, cfg.survivors)
     # fine stage: more model points, smaller steps
     st.reset_moments()
     for _ in range(cfg.fine_steps):
-        _loss(stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg).sum().backward()
+        _loss(
+            stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg, *extra
+        ).sum().backward()
         st.adam(cfg.lr * 0.5)
-    # per object, the survivor with the lower objective on a fresh fine subsample; only the
-    # chosen one is scored on every point (a KD-tree of all N points per survivor was a fifth
-    # of a naming pass)
+    # per object, the survivor with the lower objective on every point (measured: choosing by
+    # a 1,000-point subsample instead loses a mug's handle, median yaw error 2 -> 67 degrees)
     with torch.no_grad():
         rot = _rotation(st, cfg)
-        final = _loss(stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg)
     results = []
     for b, pts in enumerate(pts_list):
         model = fitters[b].model
-        mine = torch.nonzero(st.owner == b).ravel()
-        best = int(mine[torch.argmin(final[mine])])
-        full = stack.all_points(st, rot[best], best)
-        d, _ = cKDTree(full, balanced_tree=False, compact_nodes=False).query(pts)
-        z = st.params["z"][best].detach().numpy().astype(np.float64)
-        loss_b = float(
-            np.mean(d**2)
-            + cfg.size_weight * np.max((full**2).sum(1))
-            + cfg.latent_prior * np.mean(z**2)
-        )
-        mean_d = float(d.mean())
+        scored = []
+        for s_i in torch.nonzero(st.owner == b).ravel().tolist():
+            full = stack.all_points(st, rot[s_i], s_i)
+            d, _ = cKDTree(full, balanced_tree=False, compact_nodes=False).query(pts)
+            z = st.params["z"][s_i].detach().numpy().astype(np.float64)
+            objective = (
+                np.mean(d**2)
+                + cfg.size_weight * np.max((full**2).sum(1))
+                + cfg.latent_prior * np.mean(z**2)
+            )
+            scored.append((float(objective), s_i, float(d.mean()), full))
+        loss_b, best, mean_d, full = min(scored, key=lambda x: x[0])
         pose = np.eye(4)
         pose[:3, :3] = rot[best].numpy()
         pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]

@@ -1,0 +1,60 @@
+"""Free space: where a frame shows an object's surface cannot be, and the fit term built on it."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from warpgrasp.models.shape.free_space import FreeSpaceBatch
+from warpgrasp.pipelines.perception import Perception
+from warpgrasp.synthetic import tabletop_scene
+
+
+def _penalty_mm(free, points: np.ndarray) -> np.ndarray:
+    batch = FreeSpaceBatch([free])
+    pts = torch.as_tensor(points, dtype=torch.float32)[None]
+    return 1000.0 * batch.penalty(pts, torch.zeros(1, dtype=torch.long))[0].sqrt().numpy()
+
+
+def test_an_objects_own_points_are_allowed_and_points_seen_past_are_not() -> None:
+    scene = tabletop_scene(["box"], seed=3, distance=0.7)
+    res = Perception()(scene.frame)
+    (obj,) = res.objects
+    assert obj.free_space is not None
+    own = obj.points[::10]
+    assert np.percentile(_penalty_mm(obj.free_space, own), 95) < 1.0
+    # the same points moved sideways (along the table, across the view) by the box's width
+    # plus 3 cm: where the camera saw the table past the box, so about 3 cm of reach each
+    side = np.cross(res.plane.normal, own.mean(0) / np.linalg.norm(own.mean(0)))
+    side /= np.linalg.norm(side)
+    shift = float(np.ptp(own @ side)) + 0.03
+    reach = _penalty_mm(obj.free_space, own + shift * side)
+    assert reach.min() > 15.0
+    assert reach.max() < 1000.0 * shift + 10.0  # metric: no more than the move itself
+
+
+def test_what_the_camera_did_not_see_is_allowed() -> None:
+    scene = tabletop_scene(["mug"], seed=1, distance=0.7)
+    (obj,) = Perception()(scene.frame).objects
+    free = obj.free_space
+    assert free is not None
+    # far off the image, to the left: no pixel there, so no evidence against a surface
+    z = float(np.median(obj.points[:, 2]))
+    u_far = -(free.cx + 200.0)
+    off_image = np.array([[u_far * z / free.fx, 0.0, z]])
+    assert _penalty_mm(free, off_image)[0] == 0.0
+    # behind the camera or at zero depth it does not blow up
+    assert np.isfinite(_penalty_mm(free, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))).all()
+
+
+def test_a_batch_reads_each_clouds_own_crop_and_none_means_no_penalty() -> None:
+    scene = tabletop_scene(["box", "bottle"], seed=5, distance=0.75)
+    objs = Perception()(scene.frame).objects
+    assert len(objs) == 2 and all(o.free_space is not None for o in objs)
+    a, b = objs
+    batch = FreeSpaceBatch([a.free_space, None, b.free_space])
+    pts = torch.as_tensor(np.stack([a.points[:200], a.points[:200], a.points[:200]]))
+    got = batch.penalty(pts.float(), torch.tensor([0, 1, 2])).sqrt() * 1000.0
+    assert float(got[0].median()) < 1.0  # a's points in a's free space: allowed
+    assert float(got[1].max()) == 0.0  # no free space: no penalty
+    assert float(got[2].median()) > 5.0  # a's points where b's view saw past b
