@@ -246,8 +246,9 @@ class _ModelStack:
 
     def points(self, st: _Starts, idx: torch.Tensor, cfg: FitConfig) -> torch.Tensor:
         """Model points at canonical indices idx (C, M) for every start: (S, M, 3). The starts
-        are grouped by model (``fit_batch`` orders them so), and each group is computed exactly
-        as a fit of that model alone would be: a pair's result does not depend on the batch."""
+        are grouped by model (``fit_batch`` orders them so), and each group is computed as a fit
+        of that model alone computes it (a pair's result depends on the batch only through BLAS
+        rounding; see the test)."""
         p = st.params
         shapes = []
         start = 0
