@@ -216,13 +216,13 @@ def mask_to_cloud(
     if usable is None:
         usable = usable_depth(frame, config)
     depth = frame.depth_m
-    in_range = (depth >= config.min_depth_m) & (depth <= config.max_depth_m)
     # erode within the mask's box (plus a margin): the same pixels as the whole image, cheaper
     ys, xs = np.nonzero(mask)
     pad = config.erode_px + 1
     y0, y1 = max(0, ys.min() - pad), min(mask.shape[0], ys.max() + 1 + pad)
     x0, x1 = max(0, xs.min() - pad), min(mask.shape[1], xs.max() + 1 + pad)
-    crop = mask[y0:y1, x0:x1] & in_range[y0:y1, x0:x1]
+    d = depth[y0:y1, x0:x1]
+    crop = mask[y0:y1, x0:x1] & (d >= config.min_depth_m) & (d <= config.max_depth_m)
     if config.erode_px > 0:
         crop = ndimage.binary_erosion(crop, iterations=config.erode_px, border_value=0)
     m = np.zeros_like(mask)

@@ -221,21 +221,15 @@ class _Starts:
 
 
 class _ModelStack:
-    """The tensors of one or more category models, stacked so that starts fitting different
-    models share every optimisation step (one step's dispatch costs about 2 ms on a CPU, as much
-    as the arithmetic of a small batch: measured 0.2 s fixed cost per refine call)."""
+    """One or more category models whose starts share every optimisation step (one step's
+    dispatch costs about 2 ms on a CPU, as much as the arithmetic of a small batch: measured
+    0.2 s fixed cost per refine call)."""
 
     def __init__(self, fitters: list[ShapeFitter]):
         self.fitters = fitters
         self.sizes = [f.model.num_points for f in fitters]
-        n_max, l_max = max(self.sizes), max(f.model.num_components for f in fitters)
-        c = len(fitters)
-        self.canon = torch.zeros(c, n_max, 3, dtype=DTYPE)
-        self.std = torch.ones(c, l_max, dtype=DTYPE)  # padded components: zero basis, std 1
-        self.comp = torch.zeros(c, l_max, n_max, 3, dtype=DTYPE)
-        for i, f in enumerate(fitters):
-            n, lat = f.model.num_points, f.model.num_components
-            self.canon[i, :n], self.std[i, :lat], self.comp[i, :lat, :n] = f._canon, f._std, f._comp
+        # every start carries a latent this long; a model with fewer components uses its first
+        self.latent_dim = max(f.model.num_components for f in fitters)
 
     def subsample(self, rngs: list[np.random.Generator], count: int) -> torch.Tensor:
         """The same number of random canonical indices for every model: (C, M)."""
@@ -255,9 +249,11 @@ class _ModelStack:
         for c, count in enumerate(torch.bincount(st.model, minlength=len(self.fitters)).tolist()):
             if count == 0:
                 continue
-            zs = p["z"][start : start + count] * self.std[c]  # (S_c, L) latent in model units
-            basis = self.comp[c][:, idx[c]]  # (L, M, 3)
-            shapes.append(self.canon[c, idx[c]] + torch.einsum("sl,lmc->smc", zs, basis))
+            f = self.fitters[c]
+            lat = f.model.num_components
+            zs = p["z"][start : start + count, :lat] * f._std  # (S_c, L) latent in model units
+            basis = f._comp[:, idx[c]]  # (L, M, 3)
+            shapes.append(f._canon[idx[c]] + torch.einsum("sl,lmc->smc", zs, basis))
             start += count
         shape = shapes[0] if len(shapes) == 1 else torch.cat(shapes)
         rot = _rotation(st, cfg)
@@ -471,7 +467,7 @@ def fit_batch(
         pts_list.append(cloud - centres[-1])
     stack = _ModelStack(models)
     which = [models.index(f) for f in fitters]
-    lat = stack.std.shape[1]
+    lat = stack.latent_dim
     # per model, the same subsamples whatever else is in the batch
     model_rngs = [np.random.default_rng([cfg.seed, 1]) for _ in models]
     parts: list[tuple[dict[str, torch.Tensor], torch.Tensor]] = []
