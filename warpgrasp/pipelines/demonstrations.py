@@ -127,12 +127,16 @@ def record_demonstration(
     up = seen.plane.normal if seen.plane is not None else None
     mode: Mode = "upright" if up is not None else "so3"
     fitter = pipeline.shapes.fitters[cat]
-    fit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode))
+    # fitted as /predict fits it (with the frame's free space), so that the demonstration is
+    # recorded on the shape the predictions will warp it from
+    fit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode), obj.free_space)
     g = known[gripper]
     demo = make_demonstration(name, cat, g, pose, fit.completed, fit.pose, fit.latent, fit.scale)
     # the paper's check of a demonstration: predict it back from a second, independent fit of
     # the same object; a demonstration that does not predict itself is ranked lower
-    refit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode, seed=1))
+    refit = fitter.fit(
+        obj.points, up, replace(pipeline.shapes.fit_config, mode=mode, seed=1), obj.free_space
+    )
     back = transfer(demo, refit.completed, g)
     err = float("inf") if back is None else float(np.linalg.norm(back.pose[:3, 3] - pose[:3, 3]))
     demo.metadata.update(

@@ -390,11 +390,16 @@ class ShapeFitter:
 
     # --- the fit ----------------------------------------------------------------------------
     def fit(
-        self, cloud: np.ndarray, up: np.ndarray | None = None, config: FitConfig | None = None
+        self,
+        cloud: np.ndarray,
+        up: np.ndarray | None = None,
+        config: FitConfig | None = None,
+        free_space: FreeSpace | None = None,
     ) -> ShapeFit:
         """Fit the model to ``cloud`` (K, 3) metres. ``up``: the support-plane normal in the
-        cloud's frame (needed for upright mode, used by hemisphere mode)."""
-        return self.fit_many([cloud], up, config)[0]
+        cloud's frame (needed for upright mode, used by hemisphere mode); ``free_space``: where
+        the frame the cloud came from shows the object is not."""
+        return fit_batch([self], [cloud], up, config or self.config, free_space=[free_space])[0]
 
     def fit_many(
         self,
