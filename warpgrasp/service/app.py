@@ -54,7 +54,16 @@ class ServiceState:
         self.latency_s = 1.0  # running mean of /predict time, for an honest Retry-After
         self.metrics = Metrics()
 
+    def start_pool(self) -> ThreadPoolExecutor:
+        self.pool = ThreadPoolExecutor(
+            max_workers=self.settings.workers, thread_name_prefix="warpgrasp-worker"
+        )
+        return self.pool
+
     def load(self) -> None:
+        """Run on a worker of ``pool``: the thread that builds the pipeline's tensors should be
+        one that runs it (measured: a pipeline built on another thread predicted tabletop_04
+        in 7.2-7.9 s instead of 3.4-4.6 s, every torch op of the worker slower)."""
         from ..models.zoo import available, load_model
         from ..pipelines.factory import build_pipeline
 
@@ -65,9 +74,6 @@ class ServiceState:
 
         self.demos = DemonstrationStore(self.settings.demonstrations_dir)
         self.pipeline.set_user_demonstrations(self.demos.list())
-        self.pool = ThreadPoolExecutor(
-            max_workers=self.settings.workers, thread_name_prefix="warpgrasp-worker"
-        )
         self.ready = True
 
 
@@ -86,7 +92,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         t0 = time.perf_counter()
-        await asyncio.get_running_loop().run_in_executor(None, state.load)
+        await asyncio.get_running_loop().run_in_executor(state.start_pool(), state.load)
         log.info(
             json.dumps(
                 {
