@@ -58,3 +58,24 @@ def test_a_batch_reads_each_clouds_own_crop_and_none_means_no_penalty() -> None:
     assert float(got[0].median()) < 1.0  # a's points in a's free space: allowed
     assert float(got[1].max()) == 0.0  # no free space: no penalty
     assert float(got[2].median()) > 5.0  # a's points where b's view saw past b
+
+
+def test_the_penalty_is_the_bilinear_pixel_distance_in_metres() -> None:
+    """Inside the crop the penalty is the crop's distance image, bilinear at the projection,
+    times depth over focal length, squared (checked against scipy's interpolation)."""
+    from scipy import ndimage
+
+    from warpgrasp.models.shape.free_space import FreeSpace
+
+    rng = np.random.default_rng(2)
+    dist = rng.uniform(0.0, 30.0, (37, 53)).astype(np.float32)
+    free = FreeSpace(dist, 100, 80, 600.0, 610.0, 320.0, 240.0, 640, 480)
+    rows = rng.uniform(0.0, 36.0, 500)
+    cols = rng.uniform(0.0, 52.0, 500)
+    z = rng.uniform(0.3, 1.2, 500)
+    u, v = cols + free.x0, rows + free.y0  # image pixels
+    pts = np.stack([(u - free.cx) * z / free.fx, (v - free.cy) * z / free.fy, z], -1)
+    want_px = ndimage.map_coordinates(dist.astype(np.float64), [rows, cols], order=1)
+    want_m = want_px * z * 2.0 / (free.fx + free.fy)
+    got_m = _penalty_mm(free, pts) / 1000.0
+    np.testing.assert_allclose(got_m, want_m, rtol=1e-4, atol=1e-7)

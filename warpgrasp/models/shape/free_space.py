@@ -32,17 +32,32 @@ class FreeSpace:
 
 
 class FreeSpaceBatch:
-    """The free space of many clouds at once, for a batched fit: every crop in one flat
-    tensor, so one step's penalty is a few vectorised gathers whatever the number of clouds.
-    A cloud without free space (None) gets a single zero pixel: no penalty."""
+    """The free space of many clouds at once, for a batched fit: every crop in one flat table,
+    so one step's penalty is one vectorised gather whatever the number of clouds. A cloud
+    without free space (None) gets a zero crop: no penalty.
+
+    Each pixel's row of the table holds its bilinear cell's coefficients, so that the
+    interpolated distance at (i + fv, j + fu) is ``c0 + c1·fu + fv·(c2 + c3·fu)``: one gather
+    of four numbers rather than four gathers and their index arithmetic (measured at 564
+    starts x 300 points, forward and backward: see ``penalty``)."""
 
     def __init__(self, spaces: list[FreeSpace | None], dtype: torch.dtype = torch.float32):
-        images = [np.zeros((1, 1), np.float32) if f is None else f.dist_px for f in spaces]
-        sizes = np.array([im.shape for im in images])  # (B, 2) rows, cols
-        self.flat = torch.as_tensor(np.concatenate([im.ravel() for im in images]), dtype=dtype)
-        self.offset = torch.as_tensor(np.concatenate([[0], np.cumsum(sizes.prod(1))[:-1]]))
-        self.h = torch.as_tensor(sizes[:, 0])
-        self.w = torch.as_tensor(sizes[:, 1])
+        tables, sizes = [], []
+        for f in spaces:
+            d = np.zeros((2, 2), np.float32) if f is None else np.asarray(f.dist_px, np.float32)
+            # at least one whole cell, repeating the edge
+            d = np.pad(d, ((0, max(0, 2 - d.shape[0])), (0, max(0, 2 - d.shape[1]))), "edge")
+            a = d
+            b = np.concatenate([d[:, 1:], d[:, -1:]], 1)  # right neighbour (edge repeated)
+            c = np.concatenate([d[1:], d[-1:]], 0)  # lower neighbour
+            e = np.concatenate([c[:, 1:], c[:, -1:]], 1)  # lower right
+            tables.append(np.stack([a, b - a, c - a, a - b - c + e], -1).reshape(-1, 4))
+            sizes.append(d.shape)
+        size = np.array(sizes)  # (B, 2) rows, cols
+        self.table = torch.as_tensor(np.concatenate(tables), dtype=dtype)  # (P, 4)
+        self.offset = torch.as_tensor(np.concatenate([[0], np.cumsum(size.prod(1))[:-1]]))
+        self.h = torch.as_tensor(size[:, 0])
+        self.w = torch.as_tensor(size[:, 1])
 
         def column(get, default: float) -> torch.Tensor:
             return torch.as_tensor([default if f is None else get(f) for f in spaces], dtype=dtype)
@@ -57,38 +72,41 @@ class FreeSpaceBatch:
         self.u_hi = column(lambda f: f.width - f.x0, 1e9)
         self.v_hi = column(lambda f: f.height - f.y0, 1e9)
         self.any = any(f is not None for f in spaces)
+        self._owner: torch.Tensor | None = None
+        self._cols: tuple[torch.Tensor, ...] = ()
+
+    def _per_start(self, owner: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Each start's camera and crop constants, (S, 1) each. A fit calls ``penalty`` with the
+        same ``owner`` tensor until it prunes, so they are gathered once per ``owner``, not per
+        step (a dozen small gathers a step was a tenth of a refine's dispatch)."""
+        if self._owner is not owner:
+            floats = torch.stack(
+                [self.fx, self.fy, self.cx, self.cy, self.u_lo, self.v_lo, self.u_hi, self.v_hi]
+            )[:, owner, None]
+            ints = torch.stack([self.w, self.h, self.offset])[:, owner, None]
+            self._cols = (*floats.unbind(0), *ints.unbind(0))
+            self._owner = owner
+        return self._cols
 
     def penalty(self, points: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
         """Squared metric distance (S, M) by which camera-frame points (S, M, 3) of cloud
         ``owner`` (S,) reach into its free space: the pixel distance, bilinear in the
         projection (so that it has a gradient), times depth over focal length; zero off the
-        image and behind the camera."""
-        z = points[..., 2].clamp_min(1e-3)
-        fx, fy = self.fx[owner, None], self.fy[owner, None]
-        h, w = self.h[owner, None], self.w[owner, None]
-        u = fx * points[..., 0] / z + self.cx[owner, None]
-        v = fy * points[..., 1] / z + self.cy[owner, None]
-        seen = (
-            (points[..., 2] > 1e-3)
-            & (u >= self.u_lo[owner, None])
-            & (u < self.u_hi[owner, None])
-            & (v >= self.v_lo[owner, None])
-            & (v < self.v_hi[owner, None])
-        ).detach()
-        u, v = u.clamp(min=0), v.clamp(min=0)
-        u = torch.minimum(u, (w - 1).to(u.dtype))
-        v = torch.minimum(v, (h - 1).to(v.dtype))
-        j0 = torch.minimum(u.detach().floor().long(), (w - 2).clamp(min=0))
-        i0 = torch.minimum(v.detach().floor().long(), (h - 2).clamp(min=0))
-        fu, fv = u - j0, v - i0
-        j1 = torch.minimum(j0 + 1, w - 1)
-        i1 = torch.minimum(i0 + 1, h - 1)
-        base = self.offset[owner, None]
-
-        def at(i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
-            return self.flat[base + i * w + j]
-
-        dist = (at(i0, j0) * (1 - fu) + at(i0, j1) * fu) * (1 - fv) + (
-            at(i1, j0) * (1 - fu) + at(i1, j1) * fu
-        ) * fv
-        return torch.where(seen, (dist * z * 2.0 / (fx + fy)).square(), 0.0)
+        image and behind the camera. Off the crop, the nearest border pixel's distance."""
+        fx, fy, cx, cy, u_lo, v_lo, u_hi, v_hi, w, h, offset = self._per_start(owner)
+        x, y, z_raw = points.unbind(-1)
+        z = z_raw.clamp_min(1e-3)
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+        with torch.no_grad():
+            seen = (z_raw > 1e-3) & (u >= u_lo) & (u < u_hi) & (v >= v_lo) & (v < v_hi)
+            # the cell (its top-left pixel) under each projection, inside the crop
+            j0 = torch.minimum(u.floor().clamp_min(0).long(), w - 2)
+            i0 = torch.minimum(v.floor().clamp_min(0).long(), h - 2)
+            coef = self.table[offset + i0 * w + j0]  # (S, M, 4)
+        # position inside the cell; clamped to it off the crop (the border's distance)
+        fu = (u - j0).clamp(0.0, 1.0)
+        fv = (v - i0).clamp(0.0, 1.0)
+        c0, c1, c2, c3 = coef.unbind(-1)
+        dist = c0 + c1 * fu + fv * (c2 + c3 * fu)
+        return torch.where(seen, (dist * z * (2.0 / (fx + fy))).square(), 0.0)
