@@ -11,7 +11,13 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from warpgrasp.models.shape import procedural
-from warpgrasp.models.shape.inference import FitConfig, ShapeFitter, fit_batch, fit_shape
+from warpgrasp.models.shape.inference import (
+    FitConfig,
+    ShapeFitter,
+    fit_batch,
+    fit_shape,
+    nearest_indices,
+)
 from warpgrasp.models.shape.learning import sample_surface
 from warpgrasp.models.shape.rotations import axis_angle, random_rotations
 from warpgrasp.models.zoo import load_model
@@ -42,6 +48,28 @@ def known_instance(model, rng: np.random.Generator, rotation: np.ndarray):
     truth = (model.instance_points(latent) @ rotation.T) + pose[:3, 3]
     mesh.apply_transform(pose)
     return mesh, pose, truth
+
+
+@pytest.mark.parametrize(
+    "s, k, m",
+    [(3, 7, 5), (40, 300, 300), (2, 500, 2000), (1, 64, 1)],
+    ids=["tiny", "many-batches-per-chunk", "rows-per-chunk", "one-point"],
+)
+def test_nearest_indices_finds_the_nearest_point(s: int, k: int, m: int) -> None:
+    """Both chunkings give, per observed point, a model point as near as the true nearest
+    (near-ties may pick another point, as near to 1.2e-4 of the distance at 2,000 points)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(k * m)
+    obs = 0.1 * torch.randn(s, k, 3, generator=gen)
+    x = 0.1 * torch.randn(s, m, 3, generator=gen)
+    x[:, 0] = obs[:, 0]  # an exact hit: squared distance 0 must not go negative
+    idx = nearest_indices(obs, x)
+    assert idx.shape == (s, k) and idx.dtype == torch.long
+    got = (torch.gather(x, 1, idx[..., None].expand(-1, -1, 3)) - obs).norm(dim=-1)
+    best = torch.cdist(obs.double(), x.double()).amin(-1)
+    assert torch.allclose(got.double(), best, rtol=2e-4, atol=1e-7)
+    assert (idx[:, 0] == 0).all() or m == 1
 
 
 @pytest.mark.parametrize("mode", ["upright", "so3"])
@@ -131,6 +159,35 @@ def test_one_batch_over_several_models_fits_each_pair_as_alone() -> None:
     assert together[2].observed_chamfer_m < together[3].observed_chamfer_m
     with pytest.raises(ValueError, match="1 fitters for 2 clouds"):
         fit_batch([mug], clouds, up, cfg)
+
+
+def test_a_category_far_behind_its_rivals_stops_early_and_the_winner_is_unchanged() -> None:
+    """Naming races the categories tried on one object: a pair far behind its cloud's best at a
+    halving stops there with its fit so far; the other pairs run on as without the race."""
+    from warpgrasp.pipelines.shape import QUICK_FIT
+
+    rng = np.random.default_rng(11)
+    up = np.array([0.0, 0.0, 1.0])
+    mug, plate = ShapeFitter(load_model("mug")), ShapeFitter(load_model("plate"))
+    cloud = procedural.partial_view(procedural.generate("mug", 10_004), 700, rng)
+    cfg = replace(QUICK_FIT, mode="upright")
+    assert cfg.race_ratio is not None
+    total = cfg.coarse_steps + cfg.fine_steps
+    raced = fit_batch([mug, plate], [cloud, cloud], up, cfg, rivals=[0, 0])
+    free = fit_batch([mug, plate], [cloud, cloud], up, replace(cfg, race_ratio=None))
+    assert [f.steps for f in free] == [total, total]
+    assert raced[0].steps == total and raced[1].steps < total  # the plate lost, early
+    assert raced[1].observed_chamfer_m > 2.0 * raced[0].observed_chamfer_m
+    assert np.linalg.norm(raced[0].pose[:3, 3] - free[0].pose[:3, 3]) < 0.005
+    assert rotation_error_deg(raced[0].pose[:3, :3], free[0].pose[:3, :3]) < 3.0
+    assert abs(raced[0].observed_chamfer_m - free[0].observed_chamfer_m) < 0.0005
+    # pairs on different clouds are not rivals
+    apart = fit_batch([mug, plate], [cloud, cloud], up, cfg, rivals=[0, 1])
+    assert [f.steps for f in apart] == [total, total]
+    with pytest.raises(ValueError, match="rivals has 1 entries for 2 clouds"):
+        fit_batch([mug, plate], [cloud, cloud], up, cfg, rivals=[0])
+    with pytest.raises(ValueError, match="race_ratio must be above 1"):
+        fit_batch([mug], [cloud], up, replace(cfg, race_ratio=1.0), rivals=[0])
 
 
 @pytest.mark.parametrize("mode", ["hemisphere", "upright"])

@@ -52,7 +52,18 @@ QUICK_FIT = FitConfig(
     observed_points=300,
     coarse_model_points=300,
     fine_model_points=1000,
+    # a category 2.5x behind the object's best at a halving stops there (measured on the
+    # synthetic naming scenes: named right 95/107 at 2.5 and 4, 92/107 at 1.6, 93/107 without
+    # a race; shape stage 73 s in all at 2.5, 130 s without)
+    race_ratio=2.5,
 )
+
+
+# the finalists' refinement of their quick fit, from its pose, scale and latent. Measured on the
+# synthetic naming scenes: 20 + 30 steps named 97/107 right against 95/107 with the full fit's
+# 60 + 40, in 72% of the time; 10 + 30 and 20 + 20 named 92/107; 300 observed points instead of
+# 500 confused plates with bowls (92/107)
+REFINE_FIT = FitConfig(mode="upright", coarse_steps=20, fine_steps=30)
 
 
 @dataclass(frozen=True)
@@ -62,6 +73,9 @@ class NamingConfig:
     size_margin: float = 0.25  # relative slack on the size priors
     finalists: int = 2  # candidates that get a full fit
     clear_ratio: float = 1.5  # runner-up's quick fit this much worse: only the best is refined
+    retry_poor_fits: bool = True  # a refined fit above unknown_above_mm searches again
+    # the finalists' refinement of their quick fit (None: the stage's full fit config)
+    refine_fit: FitConfig | None = REFINE_FIT
 
 
 @dataclass
@@ -152,9 +166,11 @@ class ShapeStage:
         up: np.ndarray | None,
         config: FitConfig,
         init: dict[tuple[int, str], ShapeFit] | None = None,
+        refine: FitConfig | None = None,
     ) -> dict[tuple[int, str], ShapeFit]:
         """Run (object index, category) fits, all categories in one batched optimisation; jobs
-        found in ``init`` refine that fit, the others search from scratch."""
+        found in ``init`` refine that fit (with ``refine``, else ``config``), the others search
+        from scratch."""
         out: dict[tuple[int, str], ShapeFit] = {}
         init = init or {}
         for warm in (False, True):
@@ -165,9 +181,10 @@ class ShapeStage:
                 [self.fitters[c] for _, c in mine],
                 [objects[i].points for i, _ in mine],
                 up,
-                config,
+                (refine or config) if warm else config,
                 [init[j] for j in mine] if warm else None,
                 [objects[i].free_space for i, _ in mine],
+                rivals=[i for i, _ in mine],  # the categories tried on one object race
             )
             out.update(zip(mine, fits, strict=True))
         return out
@@ -184,6 +201,7 @@ class ShapeStage:
         mode: Mode = "upright" if up is not None else "so3"
         full = replace(self.fit_config, mode=mode, seed=seed)
         quick = replace(self.naming.quick_fit, mode=mode, seed=seed)
+        refine = replace(self.naming.refine_fit or full, mode=mode, seed=seed)
         allowed = (
             [c for c in (self.category_for(x) for x in classes) if c]
             if classes
@@ -223,14 +241,18 @@ class ShapeStage:
             keep = 1 if clear else self.naming.finalists
             finalists += [(i, c) for _, c in ranked[:keep]]
         # the full fits refine the quick ones (same model, same cloud) instead of searching again
-        full_fits = self._fit_groups(finalists, objects, up, full, quick_fits)
+        full_fits = self._fit_groups(finalists, objects, up, full, quick_fits, refine)
         # a refined fit that still explains the cloud poorly gets a full search before the
         # object is called unknown (a quick fit can start in the wrong basin)
         best_mm = {
             i: 1000.0 * min(full_fits[(j, c)].observed_chamfer_m for j, c in finalists if j == i)
             for i in shortlisted
         }
-        retry = [(i, c) for i, c in finalists if best_mm.get(i, 0.0) > self.naming.unknown_above_mm]
+        retry = [
+            (i, c)
+            for i, c in finalists
+            if self.naming.retry_poor_fits and best_mm.get(i, 0.0) > self.naming.unknown_above_mm
+        ]
         for key, fit in self._fit_groups(retry, objects, up, full).items():
             if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
                 full_fits[key] = fit

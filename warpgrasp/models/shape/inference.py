@@ -30,7 +30,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .free_space import FreeSpace, FreeSpaceBatch
-from .model import ShapeModel
+from .model import ShapeModel, yaw_symmetry
 from .rotations import (
     align_vectors,
     gram_schmidt,
@@ -66,6 +66,10 @@ class FitConfig:
     # weight of the mean squared reach of model points into the frame's free space (clouds that
     # come with one, see FreeSpace): pins the hidden extent of what was seen past
     free_space_weight: float = 0.3
+    # pairs that compete for one cloud (``fit_batch``'s ``rivals``): at each halving, a pair
+    # whose best start's objective is this many times its cloud's best pair's stops there
+    # (None: every pair runs to the end)
+    race_ratio: float | None = None
     seed: int = 0
 
     @property
@@ -91,6 +95,7 @@ class ShapeFit:
     seconds: float
     model_name: str
     mode: str
+    steps: int = 0  # optimisation steps run (fewer than configured: it lost a race)
 
     @property
     def extents(self) -> np.ndarray:
@@ -152,25 +157,46 @@ NN_CHUNK = 1 << 19
 
 def nearest_indices(obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Index of the nearest x point for every obs point, per batch: (S, K, 3), (S, M, 3) ->
-    (S, K). |x|² - 2 o·x by one fused batched matmul (|o|² is constant per row), searched in
-    cache-sized chunks, and ``min`` rather than ``argmin`` (3x faster on CPU, same indices)."""
+    (S, K).
+
+    Squared distances come from one batched matmul of augmented coordinates,
+    [o, |o|², 1] · [-2x, 1, |x|²] = |o - x|², searched in cache-sized chunks. The arg-min is
+    packed into the distances: a non-negative float32 orders as its int32 bits, so the low
+    ceil(log2 M) mantissa bits are replaced by the column index and one integer ``amin`` gives
+    both. Why not ``min(-1)``: torch's CPU min-with-index was 3/4 of the search (measured at
+    564 x 300 x 300: 43 ms -> 20 ms; 94 x 300 x 1000: 20 -> 14 ms). The price: ties within a
+    relative 2^(bits-23) of the smallest squared distance go to the lower index: at M = 2000 a
+    neighbour as near as the nearest to 1.2e-4 of the distance (0.1 um at 1 mm)."""
     s, k, _ = obs.shape
     m = x.shape[1]
-    sq = x.square().sum(-1)[:, None, :]  # (S, 1, M)
-    xt = x.transpose(1, 2)  # (S, 3, M)
+    bits = max(1, (m - 1).bit_length())
+    if bits > 16:
+        raise ValueError(f"nearest_indices: {m} points per batch; at most 65536")
+    low = (1 << bits) - 1
+    column = torch.arange(m, dtype=torch.int32)
+    ones_o = torch.ones(s, k, 1, dtype=obs.dtype)
+    ones_x = torch.ones(s, m, 1, dtype=x.dtype)
+    o_aug = torch.cat([obs, obs.square().sum(-1, keepdim=True), ones_o], -1)  # (S, K, 5)
+    x_aug = torch.cat([-2.0 * x, ones_x, x.square().sum(-1, keepdim=True)], -1)  # (S, M, 5)
+    x_aug = x_aug.transpose(1, 2)  # (S, 5, M)
+
+    def packed_argmin(d2: torch.Tensor) -> torch.Tensor:
+        # rounding can leave a squared distance at -1e-9: its bits read as a negative int, so
+        # it wins, as it should (it is 0, and any of several zeros is as near)
+        bits_ = d2.view(torch.int32)
+        bits_.bitwise_and_(~low).bitwise_or_(column)
+        return bits_.amin(-1).bitwise_and_(low).long()
+
     if k * m <= NN_CHUNK:  # several whole batches per chunk
         c = NN_CHUNK // (k * m)
-        parts = [
-            torch.baddbmm(sq[i : i + c], obs[i : i + c], xt[i : i + c], alpha=-2.0).min(-1)[1]
-            for i in range(0, s, c)
-        ]
-        return torch.cat(parts)
+        return torch.cat(
+            [packed_argmin(torch.bmm(o_aug[i : i + c], x_aug[i : i + c])) for i in range(0, s, c)]
+        )
     rows = max(1, NN_CHUNK // m)  # observed points per chunk, one batch at a time
     out = torch.empty(s, k, dtype=torch.long)
     for i in range(s):
         for j in range(0, k, rows):
-            block = torch.addmm(sq[i], obs[i, j : j + rows], xt[i], alpha=-2.0)
-            out[i, j : j + rows] = block.min(-1)[1]
+            out[i, j : j + rows] = packed_argmin(o_aug[i, j : j + rows] @ x_aug[i])
     return out
 
 
@@ -252,8 +278,9 @@ class _ModelStack:
             f = self.fitters[c]
             lat = f.model.num_components
             zs = p["z"][start : start + count, :lat] * f._std  # (S_c, L) latent in model units
-            basis = f._comp[:, idx[c]]  # (L, M, 3)
-            shapes.append(f._canon[idx[c]] + torch.einsum("sl,lmc->smc", zs, basis))
+            basis = f._comp_rows[idx[c]].reshape(-1, lat)  # (M * 3, L)
+            offsets = (zs @ basis.T).reshape(count, -1, 3)  # (S_c, M, 3)
+            shapes.append(f._canon[idx[c]] + offsets)
             start += count
         shape = shapes[0] if len(shapes) == 1 else torch.cat(shapes)
         rot = _rotation(st, cfg)
@@ -317,6 +344,11 @@ class ShapeFitter:
         self._canon = _tensor(model.canonical_points + model.pca_mean.reshape(n, 3))
         self._std = _tensor(np.sqrt(np.maximum(model.explained_variance, 1e-12)))
         self._comp = _tensor(model.pca_components.reshape(-1, n, 3))  # (L, N, 3)
+        # the same, one row per point (N, 3, L): a subsample is a gather of whole rows
+        # (measured: indexing the (L, N, 3) layout's middle axis was the refine's top op)
+        self._comp_rows = self._comp.permute(1, 2, 0).contiguous()
+        # measured, not assumed, so a user's model gets it too; upright starts rely on it
+        self.yaw_order = yaw_symmetry(model)
 
     # --- starts -----------------------------------------------------------------------------
     def _init_starts(
@@ -327,18 +359,27 @@ class ShapeFitter:
         cfg: FitConfig,
         lat: int,
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Parameters (latent padded to ``lat`` components) and fixed rotations of the starts."""
+        """Parameters (latent padded to ``lat`` components) and fixed rotations of the starts.
+        Upright starts spread over the yaws that differ for this model: one start for a shape
+        every yaw maps onto itself, a half turn's share of them for a 2-fold one."""
         s = cfg.num_starts
+        period = 2 * np.pi
+        if cfg.mode == "upright":
+            if up is None:
+                raise ValueError("upright mode needs the up direction (support-plane normal)")
+            if self.yaw_order == 0:
+                s = 1
+            elif self.yaw_order > 1:
+                period /= self.yaw_order
+                s = int(np.ceil(s / self.yaw_order))
         common = {
             "z": torch.zeros(s, lat, dtype=DTYPE),
             "scale": torch.ones(s, 3, dtype=DTYPE),
             "t": torch.zeros(s, 3, dtype=DTYPE),
         }
         if cfg.mode == "upright":
-            if up is None:
-                raise ValueError("upright mode needs the up direction (support-plane normal)")
             base = _tensor(align_vectors(self.model.up_axis, up))
-            theta = _tensor(np.arange(s) * (2 * np.pi / s) + rng.uniform(0, 2 * np.pi / s))
+            theta = _tensor(np.arange(s) * (period / s) + rng.uniform(0, period / s))
             params = {**common, "theta": theta, "tilt": torch.zeros(s, 2, dtype=DTYPE)}
             return params, base.expand(s, 3, 3).clone()
         init = self._initial_rotations(cloud, up, s, rng, cfg.mode)
@@ -422,13 +463,17 @@ def fit_batch(
     config: FitConfig,
     init: list[ShapeFit] | None = None,
     free_space: list[FreeSpace | None] | None = None,
+    rivals: list[int] | None = None,
 ) -> list[ShapeFit]:
     """Fit ``fitters[i]``'s model to ``clouds[i]`` for every i, all in one optimisation: the
     same result per pair as fitting it alone, at a fraction of the dispatch cost when the pairs
     are many (naming fits every plausible category to every object).
 
     ``init``: one earlier fit per pair to refine (one start each) instead of searching.
-    ``free_space``: per pair, where the frame shows the cloud's object cannot be (or None)."""
+    ``free_space``: per pair, where the frame shows the cloud's object cannot be (or None).
+    ``rivals``: per pair, the id of the cloud it competes for; with ``config.race_ratio``, a
+    pair far behind its rivals at a halving stops there and returns its fit so far (naming
+    needs the winner's fit, not how badly the losers lose)."""
     cfg = config
     if len(fitters) != len(clouds):
         raise ValueError(f"{len(fitters)} fitters for {len(clouds)} clouds")
@@ -440,6 +485,10 @@ def fit_batch(
         cfg = replace(cfg, starts=1, survivors=1)
     if free_space is not None and len(free_space) != len(clouds):
         raise ValueError(f"free_space has {len(free_space)} entries for {len(clouds)} clouds")
+    if rivals is not None and len(rivals) != len(clouds):
+        raise ValueError(f"rivals has {len(rivals)} entries for {len(clouds)} clouds")
+    if config.race_ratio is not None and config.race_ratio <= 1.0:
+        raise ValueError(f"race_ratio must be above 1, got {config.race_ratio}")
     if cfg.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
     models = list(dict.fromkeys(fitters))  # distinct fitters, in order of first use
@@ -452,6 +501,7 @@ def fit_batch(
             config,
             None if init is None else [init[i] for i in order],
             None if free_space is None else [free_space[i] for i in order],
+            None if rivals is None else [rivals[i] for i in order],
         )
         out: list[ShapeFit | None] = [None] * len(fits)
         for i, fit in zip(order, fits, strict=True):
@@ -501,47 +551,13 @@ def fit_batch(
     free = FreeSpaceBatch(free_space, DTYPE) if free_space is not None else None
     extra = (free, _tensor(np.stack(centres)))
 
-    def prune(loss: torch.Tensor, keep_per_object: int) -> None:
-        keep = []
-        for b in range(len(pts_list)):
-            mine = torch.nonzero(st.owner == b).ravel()
-            keep.append(mine[torch.argsort(loss.detach()[mine])[:keep_per_object]])
-        st.keep(torch.cat(keep))
-
-    # coarse stage: successive halving down to `survivors` per object
-    starts = cfg.num_starts
-    halvings = max(0, int(np.ceil(np.log2(max(1, starts / max(1, cfg.survivors))))))
-    prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
-    alive = starts
-    for step in range(1, cfg.coarse_steps + 1):
-        loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra)
-        loss.sum().backward()
-        st.adam(cfg.lr)
-        if step in prune_at:
-            alive = max(cfg.survivors, (alive + 1) // 2)
-            prune(loss, alive)
-    if alive > cfg.survivors:
-        with torch.no_grad():
-            loss = _loss(
-                stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra
-            )
-        prune(loss, cfg.survivors)
-    # fine stage: more model points, smaller steps
-    st.reset_moments()
-    for _ in range(cfg.fine_steps):
-        _loss(
-            stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg, *extra
-        ).sum().backward()
-        st.adam(cfg.lr * 0.5)
-    # per object, the survivor with the lower objective on every point (measured: choosing by
-    # a 1,000-point subsample instead loses a mug's handle, median yaw error 2 -> 67 degrees)
-    with torch.no_grad():
-        rot = _rotation(st, cfg)
-    results = []
-    for b, pts in enumerate(pts_list):
-        model = fitters[b].model
+    def finish(b: int, candidates: list[int], rot: torch.Tensor, steps: int) -> ShapeFit:
+        """Pair b's fit: of its candidate starts, the one with the lowest objective on every
+        point (measured: choosing by a 1,000-point subsample instead loses a mug's handle,
+        median yaw error 2 -> 67 degrees)."""
+        pts, model = pts_list[b], fitters[b].model
         scored = []
-        for s_i in torch.nonzero(st.owner == b).ravel().tolist():
+        for s_i in candidates:
             full = stack.all_points(st, rot[s_i], s_i)
             d, _ = cKDTree(full, balanced_tree=False, compact_nodes=False).query(pts)
             z = st.params["z"][s_i].detach().numpy().astype(np.float64)
@@ -556,24 +572,78 @@ def fit_batch(
         pose[:3, :3] = rot[best].numpy()
         pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]
         completed = full + centres[b]
-        lat_b = model.num_components
-        z_best = st.params["z"][best, :lat_b].detach() * fitters[b]._std
-        results.append(
-            ShapeFit(
-                pose=pose,
-                scale=st.params["scale"][best].detach().numpy().astype(np.float64),
-                latent=z_best.numpy().astype(np.float64),
-                loss=loss_b,
-                observed_chamfer_m=mean_d,
-                completed=completed,
-                vertices=completed[: model.num_vertices],
-                faces=model.faces,
-                seconds=(time.perf_counter() - started) / len(pts_list),
-                model_name=model.category,
-                mode=cfg.mode,
-            )
+        z_best = st.params["z"][best, : model.num_components].detach() * fitters[b]._std
+        return ShapeFit(
+            pose=pose,
+            scale=st.params["scale"][best].detach().numpy().astype(np.float64),
+            latent=z_best.numpy().astype(np.float64),
+            loss=loss_b,
+            observed_chamfer_m=mean_d,
+            completed=completed,
+            vertices=completed[: model.num_vertices],
+            faces=model.faces,
+            seconds=(time.perf_counter() - started) / len(pts_list),
+            model_name=model.category,
+            mode=cfg.mode,
+            steps=steps,
         )
-    return results
+
+    stopped: dict[int, ShapeFit] = {}  # pairs that lost the race, with their fit when they did
+
+    def prune(loss: torch.Tensor, keep_per_object: int, step: int) -> None:
+        """Keep each pair's best starts; with a race, stop the pairs far behind their rivals."""
+        loss = loss.detach()
+        mine = [torch.nonzero(st.owner == b).ravel() for b in range(len(pts_list))]
+        order = [m[torch.argsort(loss[m])] for m in mine]
+        losers: set[int] = set()
+        if cfg.race_ratio is not None and rivals is not None:
+            best = {b: float(loss[o[0]]) for b, o in enumerate(order) if len(o)}
+            lead: dict[int, float] = {}
+            for b, v in best.items():
+                lead[rivals[b]] = min(v, lead.get(rivals[b], np.inf))
+            losers = {b for b, v in best.items() if v > cfg.race_ratio * lead[rivals[b]]}
+        if losers:
+            with torch.no_grad():
+                rot = _rotation(st, cfg)
+            for b in losers:
+                stopped[b] = finish(b, [int(order[b][0])], rot, step)
+        st.keep(torch.cat([o[:keep_per_object] for b, o in enumerate(order) if b not in losers]))
+
+    # coarse stage: successive halving down to `survivors` per object
+    starts = cfg.num_starts
+    halvings = max(0, int(np.ceil(np.log2(max(1, starts / max(1, cfg.survivors))))))
+    prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
+    alive = starts
+    for step in range(1, cfg.coarse_steps + 1):
+        loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra)
+        loss.sum().backward()
+        st.adam(cfg.lr)
+        if step in prune_at:
+            alive = max(cfg.survivors, (alive + 1) // 2)
+            prune(loss, alive, step)
+    if alive > cfg.survivors:
+        with torch.no_grad():
+            loss = _loss(
+                stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra
+            )
+        prune(loss, cfg.survivors, cfg.coarse_steps)
+    # fine stage: more model points, smaller steps
+    st.reset_moments()
+    for _ in range(cfg.fine_steps):
+        _loss(
+            stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg, *extra
+        ).sum().backward()
+        st.adam(cfg.lr * 0.5)
+    with torch.no_grad():
+        rot = _rotation(st, cfg)
+    return [
+        stopped[b]
+        if b in stopped
+        else finish(
+            b, torch.nonzero(st.owner == b).ravel().tolist(), rot, cfg.coarse_steps + cfg.fine_steps
+        )
+        for b in range(len(pts_list))
+    ]
 
 
 def fit_shape(

@@ -107,6 +107,46 @@ class ShapeModel:
         return path
 
 
+def yaw_symmetry(model: ShapeModel, tolerance: float = 2.5, max_points: int = 1500) -> int:
+    """How the model's shapes repeat under yaw about its up axis: 0 when every yaw maps them
+    onto themselves (a can, a bowl), n for an n-fold symmetry (2: a tray turned half a turn),
+    1 for none (a mug's handle). Upright fits need one yaw start per distinct yaw, so a can
+    needs one start where a mug needs a dozen.
+
+    A yaw counts as mapping a shape onto itself when the rotated points' mean distance to the
+    unrotated ones is under ``tolerance`` times the points' own spacing (mean distance to the
+    next point), about the axis through the centroid; the mean shape and the ±2 sigma
+    instance of each of the first three components must all pass."""
+    from scipy.spatial import cKDTree
+
+    up = model.up_axis
+    skew = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
+    step = max(1, model.num_points // max_points)
+    comps = model.pca_components.reshape(model.num_components, -1, 3)[:3, ::step]
+    base = model.instance_points()[::step]
+    sigma = np.sqrt(np.maximum(model.explained_variance[:3], 0.0))
+    shapes = [base] + [base + k * s * c for s, c in zip(sigma, comps, strict=True) for k in (2, -2)]
+
+    def keeps(deg: float) -> bool:
+        a = np.radians(deg)
+        rot = np.eye(3) + np.sin(a) * skew + (1 - np.cos(a)) * skew @ skew
+        for pts in shapes:
+            tree = cKDTree(pts)
+            spacing = tree.query(pts, k=2)[0][:, 1].mean()
+            centre = pts.mean(0)
+            moved = (pts - centre) @ rot.T + centre
+            if tree.query(moved)[0].mean() > tolerance * spacing:
+                return False
+        return True
+
+    if all(keeps(d) for d in (30.0, 60.0, 90.0, 180.0)):
+        return 0
+    for n in (4, 2):
+        if all(keeps(360.0 * k / n) for k in range(1, n)):
+            return n
+    return 1
+
+
 def validate_arrays(
     canonical_points: np.ndarray,
     num_vertices: int,
