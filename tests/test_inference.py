@@ -267,3 +267,24 @@ def test_real_clouds_are_explained(
     # plausible: about as big as what was seen (minus noise), not absurdly bigger
     assert np.all(completed_extent > obs_extent * 0.8 - 0.005)
     assert np.all(completed_extent < obs_extent * 2.0 + 0.03)
+
+
+def test_the_naming_refinement_does_not_undo_a_good_quick_fit() -> None:
+    """The finalists' refinement starts from the quick fit with fresh Adam moments, whose first
+    steps move every parameter by about the learning rate: at the search's rate it kicked
+    converged bottles to 4-10 mm (seeds 0 and 2 here). It must end no worse than it started."""
+    from warpgrasp.pipelines.perception import Perception
+    from warpgrasp.pipelines.shape import QUICK_FIT, REFINE_FIT
+    from warpgrasp.synthetic import tabletop_scene
+
+    bottle = ShapeFitter(load_model("bottle"))
+    for seed in range(4):
+        seen = Perception()(tabletop_scene(["bottle"], seed=seed, distance=0.7).frame)
+        (obj,) = seen.objects
+        up = seen.plane.normal
+        quick = fit_batch(
+            [bottle], [obj.points], up, replace(QUICK_FIT, mode="upright"), None, [obj.free_space]
+        )[0]
+        refined = fit_batch([bottle], [obj.points], up, REFINE_FIT, [quick], [obj.free_space])[0]
+        assert refined.observed_chamfer_m < quick.observed_chamfer_m + 0.0003, seed
+        assert refined.observed_chamfer_m < 0.003, seed

@@ -152,3 +152,17 @@ def test_paper_models_load(shared_data: Path, name: str) -> None:
             raw["mesh_vertices"],
             atol=1e-6,
         )
+
+
+def test_yaw_symmetry_is_measured_from_the_shapes() -> None:
+    """Upright fits start once per distinct yaw, so the symmetry must be right: the bundled
+    round categories (those whose demonstrations get rotated copies) map onto themselves at
+    every yaw, a tray at a half turn, a mug's handle at none."""
+    from warpgrasp.models.shape.model import yaw_symmetry
+    from warpgrasp.models.zoo import available, load_model
+    from warpgrasp.models.zoo.demos import SYMMETRIC
+
+    orders = {name: yaw_symmetry(load_model(name)) for name in available()}
+    assert {n for n, o in orders.items() if o == 0} == SYMMETRIC
+    assert orders["mug"] == 1
+    assert orders["open_box"] == 2 and orders["box"] == 2

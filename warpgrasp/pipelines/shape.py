@@ -59,11 +59,13 @@ QUICK_FIT = FitConfig(
 )
 
 
-# the finalists' refinement of their quick fit, from its pose, scale and latent. Measured on the
-# synthetic naming scenes: 20 + 30 steps named 97/107 right against 95/107 with the full fit's
-# 60 + 40, in 72% of the time; 10 + 30 and 20 + 20 named 92/107; 300 observed points instead of
-# 500 confused plates with bowls (92/107)
-REFINE_FIT = FitConfig(mode="upright", coarse_steps=20, fine_steps=30)
+# the finalists' refinement of their quick fit, from its pose, scale and latent. At half the
+# search's learning rate: Adam's first steps move every parameter by about the learning rate
+# whatever its gradient, and at 0.02 that kicked converged fits away (measured on the 14
+# synthetic bottles: refined fits 6.7-11.5 mm on 5 of them where the quick fit was 2.6-4.1;
+# at 0.01 every one 1.5-2.6 mm). With it, 3 refined fits on the synthetic naming scenes need
+# a full search again, where 16 did. 20 + 30 steps named as many right as 60 + 40 (95/107).
+REFINE_FIT = FitConfig(mode="upright", coarse_steps=20, fine_steps=30, lr=0.01)
 
 
 @dataclass(frozen=True)
