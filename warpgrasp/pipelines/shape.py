@@ -64,8 +64,12 @@ QUICK_FIT = FitConfig(
 # whatever its gradient, and at 0.02 that kicked converged fits away (measured on the 14
 # synthetic bottles: refined fits 6.7-11.5 mm on 5 of them where the quick fit was 2.6-4.1;
 # at 0.01 every one 1.5-2.6 mm). With it, 3 refined fits on the synthetic naming scenes need
-# a full search again, where 16 did. 20 + 30 steps named as many right as 60 + 40 (95/107).
-REFINE_FIT = FitConfig(mode="upright", coarse_steps=20, fine_steps=30, lr=0.01)
+# a full search again, where 16 did. 20 + 30 steps named as many right as 60 + 40 (95/107);
+# 1,000 model points in its fine stage rather than 2,000 named 96/107 with a third less
+# nearest-neighbour work in all (grasp success, seed 0: 88% against 86% at 2,000)
+REFINE_FIT = FitConfig(
+    mode="upright", coarse_steps=20, fine_steps=30, fine_model_points=1000, lr=0.01
+)
 
 
 @dataclass(frozen=True)
