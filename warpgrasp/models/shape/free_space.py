@@ -53,7 +53,7 @@ class FreeSpaceBatch:
             e = np.concatenate([c[:, 1:], c[:, -1:]], 1)  # lower right
             tables.append(np.stack([a, b - a, c - a, a - b - c + e], -1).reshape(-1, 4))
             sizes.append(d.shape)
-        size = np.array(sizes)  # (B, 2) rows, cols
+        size: np.ndarray = np.array(sizes)  # (B, 2) rows, cols
         self.table = torch.as_tensor(np.concatenate(tables), dtype=dtype)  # (P, 4)
         self.offset = torch.as_tensor(np.concatenate([[0], np.cumsum(size.prod(1))[:-1]]))
         self.h = torch.as_tensor(size[:, 0])

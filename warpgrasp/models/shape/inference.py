@@ -378,6 +378,7 @@ class ShapeFitter:
             "t": torch.zeros(s, 3, dtype=DTYPE),
         }
         if cfg.mode == "upright":
+            assert up is not None  # checked above
             base = _tensor(align_vectors(self.model.up_axis, up))
             theta = _tensor(np.arange(s) * (period / s) + rng.uniform(0, period / s))
             params = {**common, "theta": theta, "tilt": torch.zeros(s, 2, dtype=DTYPE)}
