@@ -36,3 +36,33 @@ def test_invalid_settings_stop_the_server_with_a_named_error() -> None:
     )
     assert out.returncode == 2
     assert "sam_checkpoint" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_the_pipeline_is_warmed_up_before_the_service_says_ready(caplog) -> None:
+    """Start-up runs one rendered frame through the pipeline on the worker that will serve,
+    so the first robot request does not pay first-call costs; a failing warm-up is logged and
+    the service still comes up."""
+    import json
+    import logging
+
+    from warpgrasp.service.app import ServiceState
+    from warpgrasp.settings import Settings
+
+    state = ServiceState(Settings())
+    pool = state.start_pool()
+    try:
+        with caplog.at_level(logging.INFO, logger="warpgrasp.service"):
+            pool.submit(state.load).result()
+            assert state.ready
+            events = [json.loads(r.getMessage()) for r in caplog.records]
+            assert [e["event"] for e in events] == ["warm-up"] and events[0]["seconds"] > 0
+
+            def broken(*args, **kwargs):
+                raise RuntimeError("no frame today")
+
+            state.pipeline.predict = broken
+            pool.submit(state.warm_up).result()
+            failed = json.loads(caplog.records[-1].getMessage())
+            assert failed["event"] == "warm-up failed" and "no frame today" in failed["error"]
+    finally:
+        pool.shutdown(wait=True)
