@@ -165,4 +165,17 @@ def test_yaw_symmetry_is_measured_from_the_shapes() -> None:
     orders = {name: yaw_symmetry(load_model(name)) for name in available()}
     assert {n for n, o in orders.items() if o == 0} == SYMMETRIC
     assert orders["mug"] == 1
-    assert orders["open_box"] == 2 and orders["box"] == 2
+    assert orders["open_box"] == 2
+    # the bundled box's shape components break even the half turn: it keeps every yaw start
+    assert orders["box"] == 1
+
+
+@pytest.mark.shared_data
+def test_the_papers_mug_model_is_not_taken_for_a_round_one(shared_data) -> None:
+    """A handle is a few percent of a mug's points: the paper's mug model, rotated, has a mean
+    distance of 1.3-1.5 point spacings, which a mean-based test took for round (and gave one
+    yaw start: upright Chamfer 3.2 -> 5.1 mm in the shape-fit bench)."""
+    from warpgrasp.models.shape.model import load_shape_model, yaw_symmetry
+
+    model = load_shape_model(shared_data / "paper_models" / "mugs.npz")
+    assert yaw_symmetry(model) == 1

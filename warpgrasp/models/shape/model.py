@@ -107,16 +107,19 @@ class ShapeModel:
         return path
 
 
-def yaw_symmetry(model: ShapeModel, tolerance: float = 2.5, max_points: int = 1500) -> int:
+def yaw_symmetry(model: ShapeModel, tolerance: float = 2.0, max_points: int = 1500) -> int:
     """How the model's shapes repeat under yaw about its up axis: 0 when every yaw maps them
     onto themselves (a can, a bowl), n for an n-fold symmetry (2: a tray turned half a turn),
     1 for none (a mug's handle). Upright fits need one yaw start per distinct yaw, so a can
     needs one start where a mug needs a dozen.
 
-    A yaw counts as mapping a shape onto itself when the rotated points' mean distance to the
-    unrotated ones is under ``tolerance`` times the points' own spacing (mean distance to the
-    next point), about the axis through the centroid; the mean shape and the ±2 sigma
-    instance of each of the first three components must all pass."""
+    A yaw counts as mapping a shape onto itself when the 99th percentile of the rotated points'
+    distances to the unrotated ones is under ``tolerance`` times that of the points' own
+    spacing (distance to the next point), about the axis through the centroid; the mean shape
+    and the ±2 sigma instance of each of the first three components must all pass. A high
+    percentile, not the mean: a handle is a few percent of a mug's points (measured: the mean
+    rotated distance of the paper's mug model is 1.25-1.5 spacings, its 99th percentile
+    3.4-4.6; round shapes 0.9-1.1, a box turned half a turn 1.6)."""
     from scipy.spatial import cKDTree
 
     up = model.up_axis
@@ -132,10 +135,10 @@ def yaw_symmetry(model: ShapeModel, tolerance: float = 2.5, max_points: int = 15
         rot = np.eye(3) + np.sin(a) * skew + (1 - np.cos(a)) * skew @ skew
         for pts in shapes:
             tree = cKDTree(pts)
-            spacing = tree.query(pts, k=2)[0][:, 1].mean()
+            spacing = np.percentile(tree.query(pts, k=2)[0][:, 1], 99)
             centre = pts.mean(0)
             moved = (pts - centre) @ rot.T + centre
-            if tree.query(moved)[0].mean() > tolerance * spacing:
+            if np.percentile(tree.query(moved)[0], 99) > tolerance * spacing:
                 return False
         return True
 
