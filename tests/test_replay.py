@@ -220,13 +220,18 @@ def test_a_realsense_recording_replays_to_the_same_results_as_its_folder(
         assert abs(a.camera.depth_scale - b.camera.depth_scale) < 1e-9
     out = tmp_path / "out"
     assert main(["replay", str(rec), "--out", str(out), "--classes", CLASSES]) == 0
-    from_bag = [ln["result"]["objects"] for ln in lines(out)]
-    from_folder = [ln["result"]["objects"] for ln in lines(replayed)]
-    for a, b in zip(from_folder, from_bag, strict=True):
+    bag_lines, folder_lines = lines(out), lines(replayed)
+    for lb, lf in zip(bag_lines, folder_lines, strict=True):
+        a, b = lf["result"]["objects"], lb["result"]["objects"]
         assert [o["label"] for o in a] == [o["label"] for o in b]
         for oa, ob in zip(a, b, strict=True):
-            delta = np.subtract(oa["pose"]["position"], ob["pose"]["position"])
-            assert np.linalg.norm(delta) < 2e-3
+            ma, mb = lf["meshes"][str(oa["id"])], lb["meshes"][str(ob["id"])]
+            # the same object in the same place: compared by its completed mesh, since a box's
+            # pose may come out half a turn apart (equally right) when the intrinsics differ in
+            # the last float bits, as the recording's do
+            ca = trimesh.load(replayed / ma, force="mesh").bounds.mean(0)
+            cb = trimesh.load(out / mb, force="mesh").bounds.mean(0)
+            assert np.linalg.norm(ca - cb) < 2e-3, (oa["label"], ca, cb)
             assert len(oa["grasps"]) == len(ob["grasps"])
     assert not list(tmp_path.glob("*.bag"))  # we record .db3; see warpgrasp.clients.realsense
 
