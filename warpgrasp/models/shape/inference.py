@@ -292,7 +292,7 @@ class _ModelStack:
         p = {k: v[s_i].detach() for k, v in st.params.items()}
         with torch.no_grad():
             z = p["z"][: f.model.num_components] * f._std
-            shape = f._canon + torch.einsum("l,lnc->nc", z, f._comp)
+            shape = f._canon + f._comp_rows @ z  # (N, 3, L) @ (L,) -> (N, 3)
             return ((shape * p["scale"]) @ rot.T + p["t"]).numpy().astype(np.float64)
 
 
@@ -343,10 +343,11 @@ class ShapeFitter:
         n = model.num_points
         self._canon = _tensor(model.canonical_points + model.pca_mean.reshape(n, 3))
         self._std = _tensor(np.sqrt(np.maximum(model.explained_variance, 1e-12)))
-        self._comp = _tensor(model.pca_components.reshape(-1, n, 3))  # (L, N, 3)
-        # the same, one row per point (N, 3, L): a subsample is a gather of whole rows
-        # (measured: indexing the (L, N, 3) layout's middle axis was the refine's top op)
-        self._comp_rows = self._comp.permute(1, 2, 0).contiguous()
+        # the PCA basis one row per point (N, 3, L): a subsample is a gather of whole rows
+        # (measured: indexing an (L, N, 3) layout's middle axis was the refine's top op)
+        self._comp_rows = (
+            _tensor(model.pca_components.reshape(-1, n, 3)).permute(1, 2, 0).contiguous()
+        )
         # measured, not assumed, so a user's model gets it too; upright starts rely on it
         self.yaw_order = yaw_symmetry(model)
 
