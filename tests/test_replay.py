@@ -216,22 +216,24 @@ def test_a_realsense_recording_replays_to_the_same_results_as_its_folder(
     assert [f.frame_id for f in played] == ["scene_000000", "scene_000001", "scene_000002"]
     for a, b in zip(frames, played, strict=True):  # the recording carries the frames exactly
         assert np.array_equal(a.color, b.color) and np.array_equal(a.depth, b.depth)
-        assert abs(a.camera.fx - b.camera.fx) < 1e-3
-        assert abs(a.camera.depth_scale - b.camera.depth_scale) < 1e-9
+        assert a.camera.matrix.tolist() == b.camera.matrix.tolist()
+        assert a.camera.depth_scale == b.camera.depth_scale  # 0.001, not its float32
     out = tmp_path / "out"
     assert main(["replay", str(rec), "--out", str(out), "--classes", CLASSES]) == 0
     bag_lines, folder_lines = lines(out), lines(replayed)
+    # every frame of the recording, whatever the replay's pace (a slow consumer once lost the
+    # first frame: see iter_recording)
+    assert sorted(ln["frame_id"] for ln in bag_lines) == [f.frame_id for f in played]
     for lb, lf in zip(bag_lines, folder_lines, strict=True):
         a, b = lf["result"]["objects"], lb["result"]["objects"]
         assert [o["label"] for o in a] == [o["label"] for o in b]
-        for oa, ob in zip(a, b, strict=True):
+        for oa, ob in zip(a, b, strict=True):  # the same pixels and camera: the same answer
+            assert np.allclose(oa["pose"]["position"], ob["pose"]["position"], atol=1e-6)
+            assert oa["fit"]["loss"] == pytest.approx(ob["fit"]["loss"], rel=1e-6)
             ma, mb = lf["meshes"][str(oa["id"])], lb["meshes"][str(ob["id"])]
-            # the same object in the same place: compared by its completed mesh, since a box's
-            # pose may come out half a turn apart (equally right) when the intrinsics differ in
-            # the last float bits, as the recording's do
-            ca = trimesh.load(replayed / ma, force="mesh").bounds.mean(0)
-            cb = trimesh.load(out / mb, force="mesh").bounds.mean(0)
-            assert np.linalg.norm(ca - cb) < 2e-3, (oa["label"], ca, cb)
+            va = trimesh.load(replayed / ma, force="mesh").vertices
+            vb = trimesh.load(out / mb, force="mesh").vertices
+            assert np.abs(va - vb).max() < 1e-6
             assert len(oa["grasps"]) == len(ob["grasps"])
     assert not list(tmp_path.glob("*.bag"))  # we record .db3; see warpgrasp.clients.realsense
 

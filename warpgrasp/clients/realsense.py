@@ -12,7 +12,10 @@ goes through the same call — untested here, as no such recording is available 
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -72,11 +75,11 @@ def frame_from_realsense(
     camera = CameraIntrinsics(
         width=int(intr.width),
         height=int(intr.height),
-        fx=float(intr.fx),
-        fy=float(intr.fy),
-        cx=float(intr.ppx),
-        cy=float(intr.ppy),
-        depth_scale=float(depth.get_units()),
+        fx=_f32(intr.fx),
+        fy=_f32(intr.fy),
+        cx=_f32(intr.ppx),
+        cy=_f32(intr.ppy),
+        depth_scale=_f32(depth.get_units()),
         serial=serial,
         timestamp=float(frameset.get_timestamp()) / 1000.0,
     )
@@ -86,6 +89,13 @@ def frame_from_realsense(
         camera=camera,
         frame_id=frame_id,
     )
+
+
+def _f32(value: float) -> float:
+    """A librealsense float32 as the decimal it was set from (0.001, not 0.0010000000474974513):
+    the shortest decimal that rounds to the same float32, so that a recording of saved frames
+    plays back with the very intrinsics and depth scale they had."""
+    return float(str(np.float32(value)))
 
 
 def _already_aligned(depth_profile: Any, color_profile: Any) -> bool:
@@ -111,53 +121,163 @@ def _already_aligned(depth_profile: Any, color_profile: Any) -> bool:
 
 def iter_recording(path: str | Path, timeout_s: float = 10.0) -> Iterator[RGBDFrame]:
     """Every frame of a ``.bag``/``.db3`` recording, in order, as fast as it decodes (no camera
-    needed). Frame ids are ``<stem>_<index:06d>``, so a replay can resume by id."""
+    needed). Frame ids are ``<stem>_<index:06d>``, so a replay can resume by id.
+
+    Why not ``rs.pipeline``: a pipeline plays a file in real time until ``set_real_time(False)``
+    can be called on the device it made, after it started; a consumer busy elsewhere then lost
+    the first frameset (measured: 1 playback in 30 under load, and the replay of that recording
+    silently began at its second frame). Here the playback device is loaded and switched to
+    non-real-time before any sensor starts, and the sensors' own callbacks (which the playback
+    device calls for every recorded frame, waiting on them when not in real time) feed a small
+    queue; depth and color are paired by timestamp, then aligned as a live camera's are."""
     path = Path(path)
     if not path.is_file():
         raise RealSenseError(f"recording not found: {path}")
     if path.suffix.lower() not in RECORDING_SUFFIXES:
         raise RealSenseError(f"{path}: a recording must be .bag or .db3, got {path.suffix!r}")
     rs = _rs()
-    pipeline, config = rs.pipeline(), rs.config()
+    ctx = rs.context()
     try:
-        config.enable_device_from_file(str(path), repeat_playback=False)
-        profile = pipeline.start(config)
+        device = ctx.load_device(str(path))
     except RuntimeError as exc:
+        raise RealSenseError(f"{path}: cannot play this recording ({exc})") from exc
+    playback = device.as_playback()
+    playback.set_real_time(False)  # before anything streams: every frame waits for us
+    serial = (
+        device.get_info(rs.camera_info.serial_number)
+        if device.supports(rs.camera_info.serial_number)
+        else None
+    )
+    wanted: dict[Any, Any] = {rs.stream.depth: None, rs.stream.color: None}
+    opened = []
+    for sensor in device.query_sensors():
+        profiles = [p for p in sensor.get_stream_profiles() if p.stream_type() in wanted]
+        if profiles:
+            opened.append((sensor, profiles))
+            for p in profiles:
+                wanted[p.stream_type()] = p
+    if any(p is None for p in wanted.values()):
+        ctx.unload_device(str(path))
         raise RealSenseError(
-            f"{path}: cannot play this recording ({exc}); it needs depth and color streams"
-        ) from exc
-    try:
-        device = profile.get_device()
-        device.as_playback().set_real_time(False)  # every frame, as fast as we consume them
-        serial = (
-            device.get_info(rs.camera_info.serial_number)
-            if device.supports(rs.camera_info.serial_number)
-            else None
+            f"{path}: cannot play this recording: it needs depth and color streams"
         )
-        playback = device.as_playback()
-        align = rs.align(rs.stream.color)
-        index, idle = 0, 0.0
-        while True:
-            ok, frameset = pipeline.try_wait_for_frames(500)
-            if ok:
-                idle = 0.0
-                yield frame_from_realsense(frameset, align, f"{path.stem}_{index:06d}", serial)
-                index += 1
-                continue
-            # The last frameset can come well after the one before it: stop only once the
-            # playback says it reached the end and a second more brought nothing.
-            idle += 0.5
-            stopped = playback.current_status() == rs.playback_status.stopped
-            if (stopped and idle >= 1.0) or idle >= timeout_s:
+    arrived: queue.Queue[Any] = queue.Queue(maxsize=4)  # librealsense lends few frames
+    closing = threading.Event()
+
+    def on_frame(frame: Any) -> None:  # on the playback's thread: waiting here paces the file
+        while not closing.is_set():
+            try:
+                arrived.put(frame, timeout=0.1)
                 return
+            except queue.Full:
+                continue
+
+    started = []
+    try:
+        # Paused while the sensors start: the file is read from the first sensor's start, and
+        # a sensor not started yet drops its frames (measured: the first two color frames).
+        playback.pause()
+        for sensor, profiles in opened:
+            sensor.open(profiles)
+            sensor.start(on_frame)
+            started.append(sensor)
+        playback.resume()
+        period = 1.0 / max(1, min(p.fps() for p in wanted.values()))
+        pairs = _pair_by_time(_frames_until_end(rs, playback, arrived, timeout_s, path), period)
+        compose = _Composer(rs)
+        align = rs.align(rs.stream.color)
+        for index, (depth, color) in enumerate(pairs):
+            frameset = compose(depth, color)
+            yield frame_from_realsense(frameset, align, f"{path.stem}_{index:06d}", serial)
     finally:
-        pipeline.stop()
+        closing.set()
+        for sensor in started:
+            sensor.stop()
+        for sensor, _ in opened:
+            sensor.close()
+        ctx.unload_device(str(path))
 
 
-def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30) -> Path:
+def _frames_until_end(
+    rs: Any, playback: Any, arrived: queue.Queue[Any], timeout_s: float, path: Path
+) -> Iterator[tuple[bool, float, Any]]:
+    """(is_depth, timestamp in ms, frame) for every recorded depth and color frame, in file
+    order, until the playback reports its end and nothing more arrives."""
+    waited = 0.0
+    while True:
+        try:
+            frame = arrived.get(timeout=0.5)
+        except queue.Empty:
+            if playback.current_status() == rs.playback_status.stopped:
+                return
+            waited += 0.5
+            if waited >= timeout_s:
+                raise RealSenseError(
+                    f"{path}: no frame for {timeout_s:.0f} s and the playback is not at its end"
+                ) from None
+            continue
+        waited = 0.0
+        yield frame.profile.stream_type() == rs.stream.depth, frame.get_timestamp(), frame
+
+
+def _pair_by_time(
+    frames: Iterable[tuple[bool, float, Any]], period_s: float
+) -> Iterator[tuple[Any, Any]]:
+    """(depth, color) pairs by timestamp from frames that are in time order within each
+    stream (the two streams' callbacks run on their own threads, so one may run ahead): the
+    oldest frames of the two streams pair when within half a frame period (a D435 runs depth
+    and color unsynchronised at one rate; a recording of saved frames has them equal), and
+    the older of two that do not is skipped, as a camera's syncer would."""
+    waiting: dict[bool, deque[tuple[float, Any]]] = {True: deque(), False: deque()}
+    tolerance_ms = 500.0 * period_s
+    for is_depth, stamp, frame in frames:
+        waiting[is_depth].append((stamp, frame))
+        depths, colors = waiting[True], waiting[False]
+        while depths and colors:
+            (td, depth), (tc, color) = depths[0], colors[0]
+            if abs(td - tc) <= tolerance_ms:
+                depths.popleft()
+                colors.popleft()
+                yield depth, color
+            elif td < tc:
+                depths.popleft()
+            else:
+                colors.popleft()
+
+
+class _Composer:
+    """A depth and a color frame as one frameset, the form ``rs.align`` and
+    ``frame_from_realsense`` take (pyrealsense2 makes framesets only inside a processing
+    block)."""
+
+    def __init__(self, rs: Any):
+        self._color: Any = None
+        self._out = rs.frame_queue(1, keep_frames=True)
+        self._block = rs.processing_block(self._combine)
+        self._block.start(self._out)
+
+    def _combine(self, frame: Any, source: Any) -> None:
+        source.frame_ready(source.allocate_composite_frame([frame, self._color]))
+
+    def __call__(self, depth: Any, color: Any) -> Any:
+        self._color = color
+        self._block.invoke(depth)
+        self._color = None
+        return self._out.wait_for_frame().as_frameset()
+
+
+def write_recording(
+    frames: Iterable[RGBDFrame],
+    path: str | Path,
+    fps: int = 30,
+    depth_to_color: np.ndarray | None = None,
+) -> Path:
     """Write frames to a ``.db3`` recording through a pyrealsense2 software device, the same
     recorder a camera uses, so it plays back through ``iter_recording`` like a real one.
     All frames must share one camera (intrinsics and depth scale); extrinsics are not recorded.
+    ``depth_to_color`` (4x4, metres) records the depth as seen by its own sensor at that pose
+    from the color camera, as a D435's is (playback then aligns it); by default depth and
+    color share one optical frame, as in saved frames.
 
     The recorder drops frames when its writer falls behind (seen on a loaded 2-core machine),
     so the file is played back and counted; a short one is written again, paced more slowly,
@@ -174,7 +294,7 @@ def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30
         raise RealSenseError("no frames to record")
     kept = 0
     for attempt in range(3):
-        _record_frames(rs, todo, path, fps, pace_s=0.02 * 3**attempt)
+        _record_frames(rs, todo, path, fps, 0.02 * 3**attempt, depth_to_color)
         kept = sum(1 for _ in iter_recording(path))
         if kept == len(todo):
             return path
@@ -182,7 +302,14 @@ def write_recording(frames: Iterable[RGBDFrame], path: str | Path, fps: int = 30
     raise RealSenseError(f"{path}: the recorder kept {kept} of {len(todo)} frames; not written")
 
 
-def _record_frames(rs: Any, todo: list[RGBDFrame], path: Path, fps: int, pace_s: float) -> None:
+def _record_frames(
+    rs: Any,
+    todo: list[RGBDFrame],
+    path: Path,
+    fps: int,
+    pace_s: float,
+    depth_to_color: np.ndarray | None,
+) -> None:
     cam = todo[0].camera
     path.parent.mkdir(parents=True, exist_ok=True)
     path.unlink(missing_ok=True)
@@ -207,8 +334,7 @@ def _record_frames(rs: Any, todo: list[RGBDFrame], path: Path, fps: int, pace_s:
         profiles.append(sensor.add_video_stream(vs))
         sensors.append(sensor)
     sensors[0].add_read_only_option(rs.option.depth_units, float(cam.depth_scale))
-    # Depth and color share one optical frame (the saved frame is already aligned).
-    profiles[0].register_extrinsics_to(profiles[1], _identity_extrinsics(rs))
+    profiles[0].register_extrinsics_to(profiles[1], _extrinsics(rs, depth_to_color))
     if cam.serial:
         device.register_info(rs.camera_info.serial_number, cam.serial)
 
@@ -246,10 +372,15 @@ def _intrinsics(cam: CameraIntrinsics) -> tuple[float, ...]:
     return (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.depth_scale)
 
 
-def _identity_extrinsics(rs: Any) -> Any:
+def _extrinsics(rs: Any, pose: np.ndarray | None) -> Any:
+    """A rigid transform (4x4, metres; identity when None) as librealsense's extrinsics, whose
+    rotation is stored column-major."""
+    pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6):
+        raise RealSenseError("depth_to_color must be a 4x4 rigid transform")
     e = rs.extrinsics()
-    e.rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    e.translation = [0.0, 0.0, 0.0]
+    e.rotation = [float(v) for v in pose[:3, :3].T.ravel()]
+    e.translation = [float(v) for v in pose[:3, 3]]
     return e
 
 
