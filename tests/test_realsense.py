@@ -8,15 +8,21 @@ import time
 import numpy as np
 import pytest
 
-from warpgrasp.frames import CameraIntrinsics, RGBDFrame
-
-rs = pytest.importorskip("pyrealsense2", reason="pip install 'warpgrasp[realsense]'")
-
-from warpgrasp.clients.realsense import (  # noqa: E402
+from warpgrasp.clients.realsense import (
     RealSenseError,
+    _pair_by_time,
     iter_recording,
     write_recording,
 )
+from warpgrasp.frames import CameraIntrinsics, RGBDFrame
+
+try:
+    import pyrealsense2  # noqa: F401
+
+    HAVE_RS = True
+except ImportError:
+    HAVE_RS = False
+needs_rs = pytest.mark.skipif(not HAVE_RS, reason="pip install 'warpgrasp[realsense]'")
 
 CAMERA = CameraIntrinsics(width=320, height=240, fx=300.0, fy=300.0, cx=160.0, cy=120.0)
 
@@ -35,6 +41,7 @@ def step_frames(n: int) -> list[RGBDFrame]:
     return frames
 
 
+@needs_rs
 def test_a_slow_consumer_still_gets_every_frame_in_order(tmp_path) -> None:
     frames = step_frames(4)
     rec = write_recording(frames, tmp_path / "steps.db3")
@@ -49,6 +56,17 @@ def test_a_slow_consumer_still_gets_every_frame_in_order(tmp_path) -> None:
         assert have.camera.depth_scale == pytest.approx(0.001)
 
 
+@needs_rs
+def test_stopping_early_releases_the_recording(tmp_path) -> None:
+    rec = write_recording(step_frames(3), tmp_path / "steps.db3")
+    frames = iter_recording(rec)
+    first = next(frames)
+    frames.close()  # a consumer that stops after one frame: sensors stop, the file is freed
+    assert first.frame_id == "steps_000000"
+    assert [f.frame_id for f in iter_recording(rec)][-1] == "steps_000002"
+
+
+@needs_rs
 def test_depth_from_its_own_sensor_comes_back_aligned_to_color(tmp_path) -> None:
     # the depth sensor 15 mm to the color camera's left: a point seen by it at x is at
     # x + 15 mm for the color camera, fx * 0.015 / z pixels further right
@@ -67,6 +85,7 @@ def test_depth_from_its_own_sensor_comes_back_aligned_to_color(tmp_path) -> None
     assert np.array_equal(played.color, frames[0].color)  # color is the reference: untouched
 
 
+@needs_rs
 def test_a_recording_that_is_not_one_is_refused(tmp_path) -> None:
     fake = tmp_path / "fake.db3"
     fake.write_bytes(b"not a recording")
@@ -77,3 +96,21 @@ def test_a_recording_that_is_not_one_is_refused(tmp_path) -> None:
     (tmp_path / "frames.mp4").write_bytes(b"x")
     with pytest.raises(RealSenseError, match=r"\.bag or \.db3"):
         list(iter_recording(tmp_path / "frames.mp4"))
+
+
+def test_depth_and_color_pair_by_timestamp_whatever_their_arrival_order() -> None:
+    period = 1 / 30  # 33.3 ms
+    # a D435's streams: color 5 ms after depth; the depth callback ran two frames ahead;
+    # color frame 2 was never recorded, so depth frame 2 stays unpaired
+    depth = [(True, 33.3 * i, f"d{i}") for i in range(5)]
+    color = [(False, 33.3 * i + 5.0, f"c{i}") for i in range(5) if i != 2]
+    arrivals = depth[:3] + color[:2] + depth[3:] + color[2:]
+    assert list(_pair_by_time(arrivals, period)) == [
+        ("d0", "c0"),
+        ("d1", "c1"),
+        ("d3", "c3"),
+        ("d4", "c4"),
+    ]
+    # streams more than half a frame apart never pair
+    far = [(True, 0.0, "d"), (False, 20.0, "c")]
+    assert list(_pair_by_time(far, period)) == []

@@ -228,7 +228,8 @@ def _pair_by_time(
     oldest frames of the two streams pair when within half a frame period (a D435 runs depth
     and color unsynchronised at one rate; a recording of saved frames has them equal), and
     the older of two that do not is skipped, as a camera's syncer would."""
-    waiting: dict[bool, deque[tuple[float, Any]]] = {True: deque(), False: deque()}
+    # a stream far ahead of the other drops its oldest (librealsense lends a few frames only)
+    waiting: dict[bool, deque[tuple[float, Any]]] = {True: deque(maxlen=8), False: deque(maxlen=8)}
     tolerance_ms = 500.0 * period_s
     for is_depth, stamp, frame in frames:
         waiting[is_depth].append((stamp, frame))
