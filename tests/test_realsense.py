@@ -83,6 +83,9 @@ def test_depth_from_its_own_sensor_comes_back_aligned_to_color(tmp_path) -> None
     wall = row[260:300]  # the wall moves 5.6 px: still at 0.8 m well right of the face
     assert np.allclose(wall, 0.8, atol=0.002)
     assert np.array_equal(played.color, frames[0].color)  # color is the reference: untouched
+    with pytest.raises(RealSenseError, match="rigid transform"):
+        write_recording(frames, tmp_path / "bad.db3", depth_to_color=2 * np.eye(4))
+    assert not (tmp_path / "bad.db3").exists()
 
 
 @needs_rs

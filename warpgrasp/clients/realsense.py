@@ -121,7 +121,8 @@ def _already_aligned(depth_profile: Any, color_profile: Any) -> bool:
 
 def iter_recording(path: str | Path, timeout_s: float = 10.0) -> Iterator[RGBDFrame]:
     """Every frame of a ``.bag``/``.db3`` recording, in order, as fast as it decodes (no camera
-    needed). Frame ids are ``<stem>_<index:06d>``, so a replay can resume by id.
+    needed). Frame ids are ``<stem>_<index:06d>``, so a replay can resume by id. A playback
+    that delivers nothing for ``timeout_s`` before reaching its end raises ``RealSenseError``.
 
     Why not ``rs.pipeline``: a pipeline plays a file in real time until ``set_real_time(False)``
     can be called on the device it made, after it started; a consumer busy elsewhere then lost
@@ -172,13 +173,14 @@ def iter_recording(path: str | Path, timeout_s: float = 10.0) -> Iterator[RGBDFr
             except queue.Full:
                 continue
 
-    started = []
+    was_opened, started = [], []
     try:
         # Paused while the sensors start: the file is read from the first sensor's start, and
         # a sensor not started yet drops its frames (measured: the first two color frames).
         playback.pause()
         for sensor, profiles in opened:
             sensor.open(profiles)
+            was_opened.append(sensor)
             sensor.start(on_frame)
             started.append(sensor)
         playback.resume()
@@ -193,7 +195,7 @@ def iter_recording(path: str | Path, timeout_s: float = 10.0) -> Iterator[RGBDFr
         closing.set()
         for sensor in started:
             sensor.stop()
-        for sensor, _ in opened:
+        for sensor in was_opened:
             sensor.close()
         ctx.unload_device(str(path))
 
@@ -293,6 +295,11 @@ def write_recording(
     todo = list(frames)
     if not todo:
         raise RealSenseError("no frames to record")
+    if depth_to_color is not None:
+        pose = np.asarray(depth_to_color, dtype=np.float64)
+        rot = pose[:3, :3] if pose.shape == (4, 4) else np.zeros((3, 3))
+        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
+            raise RealSenseError("depth_to_color must be a 4x4 rigid transform (metres)")
     kept = 0
     for attempt in range(3):
         _record_frames(rs, todo, path, fps, 0.02 * 3**attempt, depth_to_color)
@@ -377,8 +384,6 @@ def _extrinsics(rs: Any, pose: np.ndarray | None) -> Any:
     """A rigid transform (4x4, metres; identity when None) as librealsense's extrinsics, whose
     rotation is stored column-major."""
     pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
-    if pose.shape != (4, 4) or not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6):
-        raise RealSenseError("depth_to_color must be a 4x4 rigid transform")
     e = rs.extrinsics()
     e.rotation = [float(v) for v in pose[:3, :3].T.ravel()]
     e.translation = [float(v) for v in pose[:3, 3]]
