@@ -129,13 +129,15 @@ def yaw_symmetry(model: ShapeModel, tolerance: float = 2.0, max_points: int = 15
     base = model.instance_points()[::step]
     sigma = np.sqrt(np.maximum(model.explained_variance[:3], 0.0))
     shapes = [base] + [base + k * s * c for s, c in zip(sigma, comps, strict=True) for k in (2, -2)]
+    trees = [cKDTree(pts) for pts in shapes]  # each shape's tree and spacing, once for all yaws
+    spacings = [
+        np.percentile(t.query(pts, k=2)[0][:, 1], 99) for t, pts in zip(trees, shapes, strict=True)
+    ]
 
     def keeps(deg: float) -> bool:
         a = np.radians(deg)
         rot = np.eye(3) + np.sin(a) * skew + (1 - np.cos(a)) * skew @ skew
-        for pts in shapes:
-            tree = cKDTree(pts)
-            spacing = np.percentile(tree.query(pts, k=2)[0][:, 1], 99)
+        for pts, tree, spacing in zip(shapes, trees, spacings, strict=True):
             centre = pts.mean(0)
             moved = (pts - centre) @ rot.T + centre
             if np.percentile(tree.query(moved)[0], 99) > tolerance * spacing:
