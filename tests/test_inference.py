@@ -17,6 +17,7 @@ from warpgrasp.models.shape.inference import (
     fit_batch,
     fit_shape,
     nearest_indices,
+    observed_distances,
 )
 from warpgrasp.models.shape.learning import sample_surface
 from warpgrasp.models.shape.rotations import axis_angle, random_rotations
@@ -70,6 +71,23 @@ def test_nearest_indices_finds_the_nearest_point(s: int, k: int, m: int) -> None
     best = torch.cdist(obs.double(), x.double()).amin(-1)
     assert torch.allclose(got.double(), best, rtol=2e-4, atol=1e-7)
     assert (idx[:, 0] == 0).all() or m == 1
+
+
+@pytest.mark.parametrize("count", [1, 7])
+def test_observed_distances_are_exact_in_order(count: int) -> None:
+    """Threaded or not, each pair gets its own observed points' exact distances to its own
+    model points, in the order asked (pairs of different sizes, so a mix-up would show)."""
+    from scipy.spatial.distance import cdist
+
+    rng = np.random.default_rng(count)
+    pairs = [
+        (rng.normal(size=(50 + 30 * i, 3)), rng.normal(size=(20 + 7 * i, 3))) for i in range(count)
+    ]
+    got = observed_distances(pairs)
+    assert len(got) == count
+    for (model, observed), d in zip(pairs, got, strict=True):
+        assert d.shape == (len(observed),)
+        np.testing.assert_allclose(d, cdist(observed, model).min(1), rtol=1e-12)
 
 
 @pytest.mark.parametrize("mode", ["upright", "so3"])

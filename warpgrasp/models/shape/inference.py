@@ -21,7 +21,9 @@ model point, plus ``beta · max |X|²`` against growing — with these changes, 
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -198,6 +200,25 @@ def nearest_indices(obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         for j in range(0, k, rows):
             out[i, j : j + rows] = packed_argmin(o_aug[i, j : j + rows] @ x_aug[i])
     return out
+
+
+def observed_distances(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """For each (model points (N, 3), observed points (K, 3)): every observed point's distance
+    to its nearest model point (K,), exact (a KD-tree per model). The trees are built and
+    queried on as many threads as there are cores: scipy releases the GIL for both (measured
+    on the 2-core Xeon, 60 trees of 11,000 points queried by 4,000: 253 ms on one thread, 139
+    ms on two), where ``query(workers=2)`` parallelises only the query and competes with
+    torch's spinning OpenMP threads just after a step."""
+
+    def one(pair: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        model, observed = pair
+        return cKDTree(model, balanced_tree=False, compact_nodes=False).query(observed)[0]
+
+    threads = min(len(pairs), os.cpu_count() or 1)
+    if threads <= 1:
+        return [one(p) for p in pairs]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(one, pairs))
 
 
 class _Starts:
@@ -553,23 +574,42 @@ def fit_batch(
     free = FreeSpaceBatch(free_space, DTYPE) if free_space is not None else None
     extra = (free, _tensor(np.stack(centres)))
 
-    def finish(b: int, candidates: list[int], rot: torch.Tensor, steps: int) -> ShapeFit:
-        """Pair b's fit: of its candidate starts, the one with the lowest objective on every
-        point (measured: choosing by a 1,000-point subsample instead loses a mug's handle,
-        median yaw error 2 -> 67 degrees)."""
-        pts, model = pts_list[b], fitters[b].model
-        scored = []
-        for s_i in candidates:
-            full = stack.all_points(st, rot[s_i], s_i)
-            d, _ = cKDTree(full, balanced_tree=False, compact_nodes=False).query(pts)
-            z = st.params["z"][s_i].detach().numpy().astype(np.float64)
-            objective = (
-                np.mean(d**2)
-                + cfg.size_weight * np.max((full**2).sum(1))
-                + cfg.latent_prior * np.mean(z**2)
-            )
-            scored.append((float(objective), s_i, float(d.mean()), full))
-        loss_b, best, mean_d, full = min(scored, key=lambda x: x[0])
+    def finish(jobs: list[tuple[int, list[int]]], rot: torch.Tensor, steps: int) -> list[ShapeFit]:
+        """Each job's pair b's fit: of its candidate starts, the one with the lowest objective
+        on every point (measured: choosing by a 1,000-point subsample instead loses a mug's
+        handle, median yaw error 2 -> 67 degrees)."""
+        keys = [(b, s_i) for b, cands in jobs for s_i in cands]
+        full = {(b, s_i): stack.all_points(st, rot[s_i], s_i) for b, s_i in keys}
+        dists = dict(
+            zip(keys, observed_distances([(full[k], pts_list[k[0]]) for k in keys]), strict=True)
+        )
+        out = []
+        for b, cands in jobs:
+            scored = []
+            for s_i in cands:
+                d, pts_full = dists[(b, s_i)], full[(b, s_i)]
+                z = st.params["z"][s_i].detach().numpy().astype(np.float64)
+                objective = (
+                    np.mean(d**2)
+                    + cfg.size_weight * np.max((pts_full**2).sum(1))
+                    + cfg.latent_prior * np.mean(z**2)
+                )
+                scored.append((float(objective), s_i, float(d.mean())))
+            loss_b, best, mean_d = min(scored)
+            out.append(fit_of(b, best, loss_b, mean_d, full[(b, best)], rot, steps))
+        return out
+
+    def fit_of(
+        b: int,
+        best: int,
+        loss_b: float,
+        mean_d: float,
+        full: np.ndarray,
+        rot: torch.Tensor,
+        steps: int,
+    ) -> ShapeFit:
+        """Pair b's fit from its chosen start ``best`` (its points ``full``, centred)."""
+        model = fitters[b].model
         pose = np.eye(4)
         pose[:3, :3] = rot[best].numpy()
         pose[:3, 3] = st.params["t"][best].detach().numpy() + centres[b]
@@ -590,7 +630,7 @@ def fit_batch(
             steps=steps,
         )
 
-    stopped: dict[int, ShapeFit] = {}  # pairs that lost the race, with their fit when they did
+    fits: dict[int, ShapeFit] = {}  # each pair's fit: when it lost the race, or at the end
 
     def prune(loss: torch.Tensor, keep_per_object: int, step: int) -> None:
         """Keep each pair's best starts; with a race, stop the pairs far behind their rivals."""
@@ -607,8 +647,8 @@ def fit_batch(
         if losers:
             with torch.no_grad():
                 rot = _rotation(st, cfg)
-            for b in losers:
-                stopped[b] = finish(b, [int(order[b][0])], rot, step)
+            lost = sorted(losers)
+            fits.update(zip(lost, finish([(b, [int(order[b][0])]) for b in lost], rot, step)))
         st.keep(torch.cat([o[:keep_per_object] for b, o in enumerate(order) if b not in losers]))
 
     # coarse stage: successive halving down to `survivors` per object
@@ -638,14 +678,10 @@ def fit_batch(
         st.adam(cfg.lr * 0.5)
     with torch.no_grad():
         rot = _rotation(st, cfg)
-    return [
-        stopped[b]
-        if b in stopped
-        else finish(
-            b, torch.nonzero(st.owner == b).ravel().tolist(), rot, cfg.coarse_steps + cfg.fine_steps
-        )
-        for b in range(len(pts_list))
-    ]
+    running = [b for b in range(len(pts_list)) if b not in fits]
+    jobs = [(b, torch.nonzero(st.owner == b).ravel().tolist()) for b in running]
+    fits.update(zip(running, finish(jobs, rot, cfg.coarse_steps + cfg.fine_steps)))
+    return [fits[b] for b in range(len(pts_list))]
 
 
 def fit_shape(
