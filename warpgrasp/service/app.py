@@ -8,6 +8,7 @@ limited (413), and malformed input gets a 4xx whose ``detail`` names the field.
 from __future__ import annotations
 
 import asyncio
+import gc
 import hmac
 import json
 import logging
@@ -75,6 +76,11 @@ class ServiceState:
         self.demos = DemonstrationStore(self.settings.demonstrations_dir)
         self.pipeline.set_user_demonstrations(self.demos.list())
         self.warm_up()
+        # what is loaded now lives as long as the service: out of the collector's sight, a
+        # full collection no longer walks it (measured on tabletop_00: one /predict in three
+        # ran a full collection of 280,000 objects, 100-110 ms; 3-5 ms once frozen)
+        gc.collect()
+        gc.freeze()
         self.ready = True
 
     def warm_up(self) -> None:
