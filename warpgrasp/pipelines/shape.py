@@ -115,6 +115,19 @@ def plane_frame_extents(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray,
     return pose, hi - lo
 
 
+def observed_size(
+    points: np.ndarray, up: np.ndarray | None, plane_offset: float | None
+) -> tuple[float, float] | None:
+    """An object's observed height above the support plane n·x + d = 0 (98th percentile, so a
+    stray point does not count) and its widest horizontal extent, metres; None without a
+    plane. Once per object: every category's size prior is checked against it."""
+    if up is None or plane_offset is None:
+        return None
+    height = float(np.percentile(points @ up + plane_offset, 98))
+    _, ext = plane_frame_extents(points, up)
+    return height, float(max(ext[0], ext[1]))
+
+
 class ShapeStage:
     """Holds one :class:`ShapeFitter` per category model."""
 
@@ -135,17 +148,14 @@ class ShapeStage:
         cat = SYNONYMS.get(key)
         return cat if cat in self.fitters else None
 
-    def plausible(
-        self, name: str, obj: ObjectCloud, up: np.ndarray | None, plane_height: np.ndarray | None
-    ) -> bool:
-        """Does the object's observed size fit the category's size prior (when it has one)?"""
+    def plausible(self, name: str, size: tuple[float, float] | None) -> bool:
+        """Does an object's observed (height, width) (``observed_size``) fit the category's
+        size prior (when it has one, and the size is known)?"""
         prior = self.fitters[name].model.metadata.get("size_prior_m")
-        if not prior or up is None or plane_height is None:
+        if not prior or size is None:
             return True
         m = self.naming.size_margin
-        height = float(np.percentile(plane_height, 98))
-        _, ext = plane_frame_extents(obj.points, up)
-        width = float(max(ext[0], ext[1]))
+        height, width = size
         h_lo, h_hi = prior["height"]
         w_lo, w_hi = prior["width"]
         return (
@@ -224,12 +234,8 @@ class ShapeStage:
                 else:
                     named.append((i, cat))
                 continue
-            height = (
-                obj.points @ up + plane_offset
-                if up is not None and plane_offset is not None
-                else None
-            )
-            cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, obj, up, height)]
+            size = observed_size(obj.points, up, plane_offset)
+            cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, size)]
             if not cands:  # no category comes in its size: nothing explains it
                 result[i] = self._unknown(replace(obj, score=0.0), "unknown", up)
             shortlist += [(i, c) for c in cands]
