@@ -60,6 +60,25 @@ def test_a_batch_reads_each_clouds_own_crop_and_none_means_no_penalty() -> None:
     assert float(got[2].median()) > 5.0  # a's points where b's view saw past b
 
 
+def test_pairs_that_share_a_clouds_free_space_read_it_as_their_own_copy_would() -> None:
+    """Naming gives one cloud's free space to every category tried on it: the batch keeps one
+    crop for them, and each pair reads exactly what it would from a crop of its own."""
+    from dataclasses import replace
+
+    scene = tabletop_scene(["box", "bottle"], seed=5, distance=0.75)
+    a, b = (o.free_space for o in Perception()(scene.frame).objects)
+    assert a is not None and b is not None
+    shared = FreeSpaceBatch([a, b, a, None, a])
+    copies = FreeSpaceBatch([a, b, replace(a), None, replace(a)])
+    assert len(shared.table) < len(copies.table)
+    rng = np.random.default_rng(0)
+    centre = np.array([0.0, 0.0, 0.75])
+    pts = torch.as_tensor(centre + rng.normal(0.0, 0.08, (5, 300, 3)), dtype=torch.float32)
+    owner = torch.arange(5)
+    torch.testing.assert_close(shared.penalty(pts, owner), copies.penalty(pts, owner))
+    assert float(shared.penalty(pts, owner)[[0, 2, 4]].max()) > 0.0  # the points do reach in
+
+
 def test_the_penalty_is_the_bilinear_pixel_distance_in_metres() -> None:
     """Inside the crop the penalty is the crop's distance image, bilinear at the projection,
     times depth over focal length, squared (checked against scipy's interpolation)."""

@@ -42,8 +42,12 @@ class FreeSpaceBatch:
     starts x 300 points, forward and backward: see ``penalty``)."""
 
     def __init__(self, spaces: list[FreeSpace | None], dtype: torch.dtype = torch.float32):
+        # each crop once: the categories a cloud is named by all share its free space
+        distinct = list({id(f): f for f in spaces}.values())
+        index = {id(f): i for i, f in enumerate(distinct)}
+        which = [index[id(f)] for f in spaces]
         tables, sizes = [], []
-        for f in spaces:
+        for f in distinct:
             d = np.zeros((2, 2), np.float32) if f is None else np.asarray(f.dist_px, np.float32)
             # at least one whole cell, repeating the edge
             d = np.pad(d, ((0, max(0, 2 - d.shape[0])), (0, max(0, 2 - d.shape[1]))), "edge")
@@ -53,9 +57,10 @@ class FreeSpaceBatch:
             e = np.concatenate([c[:, 1:], c[:, -1:]], 1)  # lower right
             tables.append(np.stack([a, b - a, c - a, a - b - c + e], -1).reshape(-1, 4))
             sizes.append(d.shape)
-        size: np.ndarray = np.array(sizes)  # (B, 2) rows, cols
+        size: np.ndarray = np.array(sizes)[which]  # (B, 2) rows, cols
         self.table = torch.as_tensor(np.concatenate(tables), dtype=dtype)  # (P, 4)
-        self.offset = torch.as_tensor(np.concatenate([[0], np.cumsum(size.prod(1))[:-1]]))
+        starts = np.concatenate([[0], np.cumsum(np.array(sizes).prod(1))[:-1]])
+        self.offset = torch.as_tensor(starts[which])
         self.h = torch.as_tensor(size[:, 0])
         self.w = torch.as_tensor(size[:, 1])
 
