@@ -20,8 +20,14 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class ServerURL(str):
+    """The server's base URL, with its process (for tests that signal it)."""
+
+    process: subprocess.Popen
+
+
 @contextmanager
-def live_server(env: dict[str, str] | None = None, timeout: float = 60.0) -> Iterator[str]:
+def live_server(env: dict[str, str] | None = None, timeout: float = 60.0) -> Iterator[ServerURL]:
     """Yields the base URL of a server that has answered /readyz; kills it on exit."""
     port = free_port()
     import tempfile
@@ -56,7 +62,9 @@ def live_server(env: dict[str, str] | None = None, timeout: float = 60.0) -> Ite
             if time.monotonic() > deadline:
                 raise RuntimeError("server did not become ready in time")
             time.sleep(0.2)
-        yield url
+        served = ServerURL(url)
+        served.process = proc
+        yield served
     finally:
         proc.terminate()
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -234,6 +235,61 @@ def test_503_when_saturated_then_recovery(scene) -> None:
             for t in ts:
                 t.join()
             assert len(results) == 2
+
+
+def _in_flight(url: str) -> float:
+    text = httpx.get(f"{url}/metrics").text
+    return float(
+        next(x for x in text.splitlines() if x.startswith("warpgrasp_in_flight ")).split()[1]
+    )
+
+
+def test_past_its_deadline_a_request_gets_504_and_its_work_keeps_its_slot(scene) -> None:
+    """A worker thread cannot be interrupted, so work given up on keeps its slot until it ends:
+    the request behind it gets 503 with Retry-After, not a place behind abandoned work (which
+    would pile up unbounded), and the service takes requests again once the worker is free."""
+    env = {"WARPGRASP_WORKERS": "1", "WARPGRASP_QUEUE_SIZE": "0", "WARPGRASP_DEADLINE_S": "0.05"}
+    with live_server(env) as url:
+        payload = form(scene)
+        r = httpx.post(f"{url}/predict", **payload, timeout=60)
+        assert r.status_code == 504, r.text
+        assert "deadline of 0.05 s exceeded" in r.json()["detail"]
+        assert "WARPGRASP_DEADLINE_S" in r.json()["detail"]
+        busy = httpx.post(f"{url}/predict", **payload, timeout=60)  # the frame takes ~1 s
+        assert busy.status_code == 503 and int(busy.headers["Retry-After"]) >= 1
+        assert _in_flight(url) == 1.0
+        until = time.monotonic() + 120
+        while _in_flight(url) > 0:  # the abandoned work finishes and frees its slot
+            assert time.monotonic() < until, "the worker never finished the abandoned frame"
+            time.sleep(0.1)
+        again = httpx.post(f"{url}/predict", **payload, timeout=60)
+        assert again.status_code == 504  # admitted again (and too slow for 50 ms, again)
+        assert httpx.get(f"{url}/healthz").status_code == 200
+
+
+def test_sigterm_lets_the_request_in_flight_finish_then_exits_cleanly(scene) -> None:
+    """Graceful shutdown: a frame being processed when the server is told to stop still gets
+    its whole answer; the server then exits by that signal (uvicorn re-raises it once it has
+    shut down, so a supervisor sees why it stopped) and takes no new connections."""
+    import signal
+
+    with live_server({"WARPGRASP_WORKERS": "1"}) as url:
+        answers: list[httpx.Response] = []
+        worker = threading.Thread(
+            target=lambda: answers.append(httpx.post(f"{url}/predict", **form(scene), timeout=120))
+        )
+        worker.start()
+        until = time.monotonic() + 30
+        while _in_flight(url) < 1:  # the frame is in the worker
+            assert time.monotonic() < until
+            time.sleep(0.02)
+        url.process.send_signal(signal.SIGTERM)
+        worker.join(timeout=120)
+        assert len(answers) == 1 and answers[0].status_code == 200, answers
+        assert len(answers[0].json()["objects"]) == 3
+        assert url.process.wait(timeout=60) == -signal.SIGTERM
+        with pytest.raises(httpx.ConnectError):
+            httpx.get(f"{url}/healthz", timeout=2)
 
 
 @settings(

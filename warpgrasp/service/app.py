@@ -300,6 +300,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         loop = asyncio.get_running_loop()
         try:
             future = loop.run_in_executor(state.pool, state.pipeline.predict, frame, opts)
+        except BaseException:
+            state.admission.leave()
+            raise
+        # the slot is the worker's until the work is done, not until the client stops waiting:
+        # a worker thread cannot be stopped, and work given up on still occupies it (freed at
+        # the deadline instead, timed-out work piled up in the pool's unbounded queue)
+        future.add_done_callback(lambda _: state.admission.leave())
+        try:
             result: PredictResult = await asyncio.wait_for(
                 asyncio.shield(future), state.settings.deadline_s
             )
@@ -312,8 +320,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return _error(
                 500, "internal error while processing the frame; the request id is in X-Request-ID"
             )
-        finally:
-            state.admission.leave()
         state.latency_s = 0.8 * state.latency_s + 0.2 * (time.perf_counter() - t_start)
         for name, ms in result.timings_ms.items():
             state.metrics.stage.labels(name.removesuffix("_ms")).observe(ms / 1000)
