@@ -112,6 +112,13 @@ BAD = [
         "color",
     ),
     ("empty color", lambda s: {"color": ("c.png", b"", "image/png")}, "color"),
+    (  # a few kilobytes that would decode to 60 MB: refused by its header, before decoding
+        "huge color",
+        lambda s: {
+            "color": ("c.png", _png_bytes(np.zeros((4000, 5000, 3), np.uint8)), "image/png")
+        },
+        "color",
+    ),
     (
         "mismatched sizes",
         lambda s: {"depth": ("d.png", _png_bytes(s.frame.depth[:100]), "image/png")},
