@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -66,3 +67,62 @@ def test_the_pipeline_is_warmed_up_before_the_service_says_ready(caplog) -> None
             assert failed["event"] == "warm-up failed" and "no frame today" in failed["error"]
     finally:
         pool.shutdown(wait=True)
+
+
+def test_uploads_are_decoded_off_the_event_loop(monkeypatch) -> None:
+    """Decoding an upload takes 15-20 ms at 640x480 and far longer at the pixel limit: on the
+    event loop it would hold up /healthz and every other request. A real server, in this
+    process so that the decoder can be watched."""
+    import json
+    import threading
+
+    import uvicorn
+
+    from warpgrasp.frames import encode_png
+    from warpgrasp.service import app as service_app
+    from warpgrasp.settings import Settings
+    from warpgrasp.synthetic import tabletop_scene
+
+    decoded_on: list[int] = []
+    real = service_app.decode_color
+
+    def watched(data: bytes):
+        decoded_on.append(threading.get_ident())
+        return real(data)
+
+    monkeypatch.setattr(service_app, "decode_color", watched)
+    port = free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(
+            service_app.create_app(Settings()), host="127.0.0.1", port=port, log_level="warning"
+        )
+    )
+    loop_thread = threading.Thread(target=server.run)
+    loop_thread.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(600):
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        frame = tabletop_scene(["mug"], seed=2).frame
+        r = httpx.post(
+            f"{url}/predict",
+            files={
+                "color": ("c.png", encode_png(frame.color), "image/png"),
+                "depth": ("d.png", encode_png(frame.depth), "image/png"),
+            },
+            data={
+                "camera": json.dumps(frame.camera.to_json()),
+                "options": json.dumps({"include_mesh": False}),
+            },
+            timeout=120,
+        )
+        assert r.status_code == 200, r.text
+    finally:
+        server.should_exit = True
+        loop_thread.join(timeout=60)
+    assert decoded_on and loop_thread.ident not in decoded_on

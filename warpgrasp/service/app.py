@@ -99,6 +99,15 @@ class ServiceState:
         log.info(json.dumps({"event": "warm-up", "seconds": round(time.perf_counter() - t0, 2)}))
 
 
+async def _decode_frame(color: bytes, depth: bytes, camera: CameraIntrinsics) -> RGBDFrame:
+    """The uploaded images as a frame, decoded off the event loop: a 640x480 pair takes 15-20
+    ms and an image at the pixel limit far longer, time in which /healthz and every other
+    request would wait (measured on tabletop_00's PNGs)."""
+    return await asyncio.to_thread(
+        lambda: RGBDFrame(decode_color(color), decode_depth(depth), camera)
+    )
+
+
 def _error(
     status: int, detail: str, field: str | None = None, headers: dict[str, str] | None = None
 ) -> JSONResponse:
@@ -285,8 +294,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 422, f"options{'.' + where if where else ''}: {err.get('msg')}", "options"
             )
         try:
-            cam = CameraIntrinsics.from_json(camera)
-            frame = RGBDFrame(decode_color(color), decode_depth(depth), cam)
+            frame = await _decode_frame(color, depth, CameraIntrinsics.from_json(camera))
         except FrameError as exc:
             return _error(422, str(exc), exc.field.split(".")[0])
         if not state.admission.try_enter():
@@ -434,10 +442,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if frame_of_pose not in ("camera", "world"):
             return _error(422, "frame_of_pose: must be camera or world", "frame_of_pose")
         try:
-            frame = RGBDFrame(
-                decode_color(await color.read()),
-                decode_depth(await depth.read()),
-                CameraIntrinsics.from_json(camera),
+            frame = await _decode_frame(
+                await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
             )
         except FrameError as exc:
             return _error(422, str(exc), exc.field.split(".")[0])
