@@ -630,7 +630,7 @@ def fit_batch(
             steps=steps,
         )
 
-    fits: dict[int, ShapeFit] = {}  # each pair's fit: when it lost the race, or at the end
+    done: dict[int, ShapeFit] = {}  # each pair's fit: when it lost the race, or at the end
 
     def prune(loss: torch.Tensor, keep_per_object: int, step: int) -> None:
         """Keep each pair's best starts; with a race, stop the pairs far behind their rivals."""
@@ -648,7 +648,9 @@ def fit_batch(
             with torch.no_grad():
                 rot = _rotation(st, cfg)
             lost = sorted(losers)
-            fits.update(zip(lost, finish([(b, [int(order[b][0])]) for b in lost], rot, step)))
+            done.update(
+                zip(lost, finish([(b, [int(order[b][0])]) for b in lost], rot, step), strict=True)
+            )
         st.keep(torch.cat([o[:keep_per_object] for b, o in enumerate(order) if b not in losers]))
 
     # coarse stage: successive halving down to `survivors` per object
@@ -678,10 +680,10 @@ def fit_batch(
         st.adam(cfg.lr * 0.5)
     with torch.no_grad():
         rot = _rotation(st, cfg)
-    running = [b for b in range(len(pts_list)) if b not in fits]
+    running = [b for b in range(len(pts_list)) if b not in done]
     jobs = [(b, torch.nonzero(st.owner == b).ravel().tolist()) for b in running]
-    fits.update(zip(running, finish(jobs, rot, cfg.coarse_steps + cfg.fine_steps)))
-    return [fits[b] for b in range(len(pts_list))]
+    done.update(zip(running, finish(jobs, rot, cfg.coarse_steps + cfg.fine_steps), strict=True))
+    return [done[b] for b in range(len(pts_list))]
 
 
 def fit_shape(
