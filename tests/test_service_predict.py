@@ -188,9 +188,14 @@ def test_sdk_reports_an_unreachable_server_after_bounded_retries() -> None:
 def test_request_id_is_returned_and_metrics_count(server) -> None:
     r = httpx.get(f"{server}/v1/models", headers={"X-Request-ID": "abc123"})
     assert r.headers["x-request-id"] == "abc123"
+    for junk in ("x" * 500, "a b", '{"json": 1}'):  # not a plain token: a fresh id instead
+        got = httpx.get(f"{server}/healthz", headers={"X-Request-ID": junk}).headers
+        assert got["x-request-id"] != junk and len(got["x-request-id"]) == 16
+    assert httpx.get(f"{server}/healthz").headers["x-request-id"]  # one is always given
     text = httpx.get(f"{server}/metrics").text
     assert 'warpgrasp_requests_total{code="200",route="/v1/models"}' in text
-    assert "warpgrasp_stage_seconds_bucket" in text and "warpgrasp_in_flight" in text
+    # the stage histogram is declared from the start (its samples come with the first frame)
+    assert "# TYPE warpgrasp_stage_seconds histogram" in text and "warpgrasp_in_flight" in text
 
 
 def test_auth_on() -> None:

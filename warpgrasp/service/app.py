@@ -12,6 +12,7 @@ import gc
 import hmac
 import json
 import logging
+import re
 import time
 import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -38,6 +39,7 @@ log = logging.getLogger("warpgrasp.service")
 
 # No data behind these: the viewer's upload page and its bundled script load without a key
 # (a browser cannot send a bearer header for a page or a <script>); POST /viewer needs it.
+REQUEST_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 PUBLIC_GETS = {"/healthz", "/viewer", "/viewer/plotly.min.js"}
 
 
@@ -151,7 +153,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def request_context(
         request: Request, call_next: Callable[[Request], Awaitable[Response]]
     ) -> Response:
-        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        # a caller's id is kept when it is a plain token (it goes into every log line and back
+        # in the response); anything else gets a fresh one
+        given = request.headers.get("x-request-id", "")
+        rid = given if REQUEST_ID.fullmatch(given) else uuid.uuid4().hex[:16]
         t0 = time.perf_counter()
         key = state.settings.api_key
         public = request.method in ("GET", "HEAD") and request.url.path in PUBLIC_GETS
