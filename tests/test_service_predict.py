@@ -185,6 +185,46 @@ def test_sdk_reports_an_unreachable_server_after_bounded_retries() -> None:
         client.models()
 
 
+def _predict_requests(url: str) -> float:
+    text = httpx.get(f"{url}/metrics").text
+    rows = [x for x in text.splitlines() if x.startswith("warpgrasp_requests_total{")]
+    return sum(float(x.split()[-1]) for x in rows if 'route="/predict"' in x)
+
+
+def test_sdk_timeout_is_a_clear_error_and_the_frame_is_not_sent_again(server, scene) -> None:
+    """A read timeout is not retried (the server is still working on the frame; sending it
+    again would queue it twice) and surfaces as a WarpgraspError that says what happened."""
+    until = time.monotonic() + 120
+    while _in_flight(server) > 0:
+        assert time.monotonic() < until
+        time.sleep(0.1)
+    before = _predict_requests(server)
+    with (
+        Client(server, timeout=0.3, max_retries=3, backoff_s=0.01) as client,
+        pytest.raises(WarpgraspError, match=r"within the 0\.3 s timeout \(ReadTimeout") as info,
+    ):
+        client.predict(scene.frame)  # about a second of work: longer than 0.3 s
+    assert info.value.status is None
+    while _in_flight(server) > 0:  # the server finishes the frame anyway
+        assert time.monotonic() < until
+        time.sleep(0.1)
+    assert _predict_requests(server) == before + 1
+
+
+def test_sdk_camera_argument_is_json_text_a_mapping_or_a_file(server, scene, tmp_path) -> None:
+    cam = scene.frame.camera.to_json()
+    with Client(server) as client:
+        with pytest.raises(FileNotFoundError, match="neither camera JSON text nor a file"):
+            client.predict(scene.frame.color, scene.frame.depth, str(tmp_path / "missing.json"))
+        path = tmp_path / "camera.json"
+        path.write_text(json.dumps(cam))
+        for camera in (cam, json.dumps(cam), path, str(path)):
+            res = client.predict(
+                scene.frame.color, scene.frame.depth, camera, max_objects=1, include_mesh=False
+            )
+            assert len(res.objects) == 1
+
+
 def test_request_id_is_returned_and_metrics_count(server) -> None:
     r = httpx.get(f"{server}/v1/models", headers={"X-Request-ID": "abc123"})
     assert r.headers["x-request-id"] == "abc123"

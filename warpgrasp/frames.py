@@ -29,6 +29,24 @@ class FrameError(ValueError):
         self.problem = problem
 
 
+def rigid_transform(value: Any, field_name: str) -> np.ndarray:
+    """``value`` as a (4, 4) float64 rigid transform (orthonormal rotation, last row 0 0 0 1),
+    or a :class:`FrameError` naming ``field_name``."""
+    e = np.asarray(value, dtype=np.float64)
+    if e.shape != (4, 4) or not np.isfinite(e).all():
+        raise FrameError(field_name, f"must be a finite 4x4 matrix, got shape {e.shape}")
+    r = e[:3, :3]
+    if (
+        not np.allclose(r @ r.T, np.eye(3), atol=1e-3)
+        or np.linalg.det(r) < 0
+        or not np.allclose(e[3], [0, 0, 0, 1])
+    ):
+        raise FrameError(
+            field_name, "must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
+        )
+    return e
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole intrinsics of the color image (depth is aligned to it)."""
@@ -82,21 +100,7 @@ class CameraIntrinsics:
                 "e.g. 0.001 for millimetres)",
             )
         if self.extrinsics is not None:
-            e = np.asarray(self.extrinsics, dtype=np.float64)
-            if e.shape != (4, 4) or not np.isfinite(e).all():
-                raise FrameError(
-                    "camera.extrinsics", f"must be a finite 4x4 matrix, got shape {e.shape}"
-                )
-            r = e[:3, :3]
-            if (
-                not np.allclose(r @ r.T, np.eye(3), atol=1e-3)
-                or np.linalg.det(r) < 0
-                or not np.allclose(e[3], [0, 0, 0, 1])
-            ):
-                raise FrameError(
-                    "camera.extrinsics",
-                    "must be a rigid transform (orthonormal rotation, last row 0 0 0 1)",
-                )
+            e = rigid_transform(self.extrinsics, "camera.extrinsics")
             object.__setattr__(self, "extrinsics", e)
 
     @property

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from .frames import rigid_transform
 from .models.shape.rotations import matrix_to_quaternion_xyzw
 
 
@@ -130,14 +131,34 @@ class ObjectResult(BaseModel):
     mesh: Mesh | None = Field(default=None, description="in the camera frame")
     grasps: list[Grasp] = Field(default_factory=list)
 
-    def mesh_trimesh(self) -> Any:
+    def mesh_trimesh(self, camera_to_world: Any = None) -> Any:
+        """The completed mesh as a ``trimesh.Trimesh``, in the camera frame, or in the world
+        frame of a (4, 4) ``camera_to_world``."""
         if self.mesh is None:
             raise ValueError(f"object {self.id} has no mesh (request include_mesh=true)")
-        return self.mesh.to_trimesh()
+        mesh = self.mesh.to_trimesh()
+        if camera_to_world is not None:
+            mesh.apply_transform(_rigid(camera_to_world))
+        return mesh
 
-    def grasp_matrices(self) -> np.ndarray:
-        """Grasps as an (G, 4, 4) array, best first."""
-        return np.asarray([g.pose.matrix for g in self.grasps], dtype=np.float64).reshape(-1, 4, 4)
+    def grasp_matrices(self, world: bool = False) -> np.ndarray:
+        """Grasps as an (G, 4, 4) array, best first; ``world``: their ``pose_world``."""
+        if not world:
+            poses = [g.pose for g in self.grasps]
+        elif any(g.pose_world is None for g in self.grasps):
+            raise ValueError(
+                f"object {self.id} has no world poses: send camera extrinsics with the frame, "
+                "or call PredictResult.to_world(camera_to_world)"
+            )
+        else:
+            poses = [g.pose_world for g in self.grasps if g.pose_world is not None]
+        return np.asarray([p.matrix for p in poses], dtype=np.float64).reshape(-1, 4, 4)
+
+    def set_world(self, camera_to_world: np.ndarray) -> None:
+        """Fill ``pose_world`` on this object and its grasps from a checked (4, 4) transform."""
+        self.pose_world = Pose.from_matrix(camera_to_world @ self.pose.as_array())
+        for g in self.grasps:
+            g.pose_world = Pose.from_matrix(camera_to_world @ g.pose.as_array())
 
 
 class PredictOptions(BaseModel):
@@ -171,3 +192,17 @@ class PredictResult(BaseModel):
     frame_id: str
     timings_ms: dict[str, float] = Field(default_factory=dict)
     objects: list[ObjectResult] = Field(default_factory=list)
+
+    def to_world(self, camera_to_world: Any) -> PredictResult:
+        """A copy with ``pose_world`` on every object and grasp, for a camera->world (4, 4)
+        rigid transform known on the robot's side (a camera on an arm moves between frames;
+        the server fills these itself when the frame's camera JSON carries ``extrinsics``)."""
+        ext = _rigid(camera_to_world)
+        out = self.model_copy(deep=True)
+        for obj in out.objects:
+            obj.set_world(ext)
+        return out
+
+
+def _rigid(value: Any) -> np.ndarray:
+    return rigid_transform(value, "camera_to_world")

@@ -70,10 +70,12 @@ def _camera_text(camera: CameraIntrinsics | Mapping[str, Any] | str | Path) -> s
         return json.dumps(camera.to_json())
     if isinstance(camera, Mapping):
         return json.dumps(dict(camera))
+    if isinstance(camera, str) and camera.lstrip().startswith("{"):
+        return camera  # camera.json's text
     path = Path(camera)
-    if path.is_file():
-        return path.read_text()
-    return str(camera)
+    if not path.is_file():
+        raise FileNotFoundError(f"camera: {camera!r} is neither camera JSON text nor a file")
+    return path.read_text()
 
 
 class _Core:
@@ -130,6 +132,15 @@ class _Core:
                 return min(float(after), self.max_backoff_s)
         return min(self.backoff_s * (2**attempt) * (1 + 0.25 * random.random()), self.max_backoff_s)
 
+    def no_answer(self, exc: httpx.TransportError) -> WarpgraspError:
+        """The request went out and no answer came. Not retried: the server may still be
+        working on the frame, and sending it again would queue it twice."""
+        if isinstance(exc, httpx.TimeoutException):
+            what = f"no answer from {self.base_url} within the {self.timeout} s timeout"
+        else:
+            what = f"the connection to {self.base_url} failed mid-request"
+        return WarpgraspError(None, f"{what} ({type(exc).__name__}: {exc})")
+
     @staticmethod
     def decode(response: httpx.Response) -> dict[str, Any]:
         rid = response.headers.get("x-request-id")
@@ -176,6 +187,8 @@ class Client:
                     raise WarpgraspError(
                         None, f"cannot reach {self._core.base_url}: {exc}"
                     ) from exc
+            except httpx.TransportError as exc:  # a timeout mid-request: not retried
+                raise self._core.no_answer(exc) from exc
             else:
                 wait = self._core.delay(attempt, response)
                 if wait is None:
@@ -247,6 +260,8 @@ class AsyncClient:
                     raise WarpgraspError(
                         None, f"cannot reach {self._core.base_url}: {exc}"
                     ) from exc
+            except httpx.TransportError as exc:  # a timeout mid-request: not retried
+                raise self._core.no_answer(exc) from exc
             else:
                 wait = self._core.delay(attempt, response)
                 if wait is None:

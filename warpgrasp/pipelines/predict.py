@@ -101,7 +101,8 @@ class Pipeline:
         timings["grasp_ms"] = grasp_time * 1000
         timings["output_ms"] = (time.perf_counter() - t2 - grasp_time) * 1000
         if frame.camera.extrinsics is not None:
-            _add_world(objects, frame.camera.extrinsics)
+            for res in objects:  # extrinsics were checked rigid with the camera
+                res.set_world(frame.camera.extrinsics)
         timings["total_ms"] = (time.perf_counter() - t0) * 1000
         return PredictResult(
             frame_id=frame.frame_id or uuid.uuid4().hex[:12], timings_ms=timings, objects=objects
@@ -137,11 +138,3 @@ def _as_glb(mesh: Mesh) -> Mesh:
     buf = io.BytesIO()
     tm.export(buf, file_type="glb")
     return Mesh(glb_base64=base64.b64encode(buf.getvalue()).decode("ascii"))
-
-
-def _add_world(objects: list[ObjectResult], extrinsics: np.ndarray) -> None:
-    ext = np.asarray(extrinsics, dtype=np.float64)
-    for obj in objects:
-        obj.pose_world = Pose.from_matrix(ext @ obj.pose.as_array())
-        for g in obj.grasps:
-            g.pose_world = Pose.from_matrix(ext @ g.pose.as_array())
