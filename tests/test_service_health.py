@@ -22,6 +22,11 @@ def test_health_ready_and_models_on_a_real_server() -> None:
             m["name"] for m in models["shape_models"]
         }
         assert models["detector"] == "none" and models["device"] in ("cpu", "cuda")
+        # every bundled category comes with its demonstrations, named
+        demos = models["demonstrations"]
+        assert {m["name"] for m in models["shape_models"]} <= set(demos)
+        assert all(d and all(x["name"] and x["source"] for x in d) for d in demos.values())
+        assert {"mug.rim", "mug.handle"} <= {x["name"] for x in demos["mug"]}
         spec = httpx.get(f"{url}/openapi.json").json()
         assert "/healthz" in spec["paths"]
 

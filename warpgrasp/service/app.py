@@ -229,6 +229,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 }
                 for n, m in sorted(state.shape_models.items())
             ],
+            # per category, every demonstration its grasps are transferred from (bundled and
+            # the user's): what a robot team checks before trusting a category's grasps
+            "demonstrations": {
+                cat: [
+                    {"name": d.name, "source": d.metadata.get("source", "bundled")} for d in demos
+                ]
+                for cat, demos in sorted(state.pipeline.grasps.demos.items())
+            }
+            if state.pipeline
+            else {},
             "gripper": state.pipeline.grasps.gripper.to_json() if state.pipeline else None,
             "detector": state.settings.detector,
             "segmenter": state.settings.segmenter,
