@@ -41,6 +41,13 @@ def server_pid(port: int) -> int:
     return int(out.stdout.split()[0])
 
 
+def narrowest_width(obj: dict) -> float:
+    """The object's narrowest horizontal extent, metres: its mesh in its own frame (z up)."""
+    pose = np.asarray(obj["pose"]["matrix"])
+    local = (np.asarray(obj["mesh"]["vertices"]) - pose[:3, 3]) @ pose[:3, :3]
+    return float(np.ptp(local[:, :2], axis=0).min())
+
+
 def payload(folder: Path) -> dict:
     return {
         "files": {
@@ -68,6 +75,7 @@ def main() -> None:
         for _ in range(20):
             httpx.get(f"{url}/healthz")
         health_ms = (time.perf_counter() - t0) / 20 * 1000
+        stroke_mm = 1000 * httpx.get(f"{url}/v1/models").json()["gripper"]["stroke_m"]
         rows, requests = [], 0
         for folder in frames:
             lat, stages, objs, grasps = [], [], 0, 0
@@ -80,6 +88,13 @@ def main() -> None:
                 stages.append(res["timings_ms"])
                 objs = len(res["objects"])
                 grasps = sum(1 for o in res["objects"] if o["grasps"])
+                # why an object has none: its narrowest horizontal width (object frame, z up)
+                # against the gripper's stroke
+                ungrasped = [
+                    f"{o['label']} {1000 * narrowest_width(o):.0f} mm"
+                    for o in res["objects"]
+                    if not o["grasps"]
+                ]
             st = {k: np.median([s[k] for s in stages]) / 1000 for k in stages[0]}
             rows.append(
                 [
@@ -90,6 +105,7 @@ def main() -> None:
                     f"{st.get('perception_ms', 0):.2f}",
                     f"{st.get('shape_ms', 0):.2f}",
                     f"{st.get('grasp_ms', 0):.2f}",
+                    ", ".join(ungrasped) or "-",
                 ]
             )
             print(rows[-1], flush=True)
@@ -130,6 +146,7 @@ def main() -> None:
             "perception s",
             "shape s",
             "grasps s",
+            "without grasps (narrowest width)",
         ],
         rows,
     )
@@ -145,7 +162,9 @@ def main() -> None:
 
 Machine: {machine()}.
 A real `warpgrasp serve` (1 worker, queue 2) on 127.0.0.1, embedded default, the real frames
-posted {args.repeats} times each; every object is named, fitted and grasped. Baseline in the same
+posted {args.repeats} times each; every object is named (or called unknown), fitted and offered
+grasps; the last column lists any without one, with its narrowest horizontal width (the
+gripper opens {stroke_mm:.0f} mm). Baseline in the same
 run: `GET /healthz` takes {health_ms:.1f} ms. Targets: median at most 3 s per frame; no errors but
 503s under 4 concurrent clients; resident memory under 2.5 GiB.
 
