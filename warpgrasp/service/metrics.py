@@ -38,7 +38,8 @@ class Metrics:
         )
         self.queue_depth = Gauge(
             "warpgrasp_in_flight",
-            "predict requests admitted (running or queued)",
+            "frames admitted and not finished: running or queued (one whose request passed its "
+            "deadline stays until the worker is done with it)",
             registry=self.registry,
         )
         self.objects = Counter(
