@@ -162,9 +162,9 @@ def main() -> None:
 
 Machine: {machine()}.
 A real `warpgrasp serve` (1 worker, queue 2) on 127.0.0.1, embedded default, the real frames
-posted {args.repeats} times each; every object is named (or called unknown), fitted and offered
-grasps; the last column lists any without one, with its narrowest horizontal width (the
-gripper opens {stroke_mm:.0f} mm). Baseline in the same
+posted {args.repeats} times each; every object is named and fitted (or called unknown and given
+its box) and offered grasps; the last column lists any without one, with its narrowest
+horizontal width (the gripper opens {stroke_mm:.0f} mm). Baseline in the same
 run: `GET /healthz` takes {health_ms:.1f} ms. Targets: median at most 3 s per frame; no errors but
 503s under 4 concurrent clients; resident memory under 2.5 GiB.
 
