@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ..frames import CameraIntrinsics, RGBDFrame
+from ..frames import CameraIntrinsics, FrameError, RGBDFrame, rigid_transform
 
 INSTALL_HINT = "pip install 'warpgrasp[realsense]'  (the pyrealsense2 wheel from PyPI)"
 RECORDING_SUFFIXES = (".bag", ".db3")
@@ -296,10 +296,10 @@ def write_recording(
     if not todo:
         raise RealSenseError("no frames to record")
     if depth_to_color is not None:
-        pose = np.asarray(depth_to_color, dtype=np.float64)
-        rot = pose[:3, :3] if pose.shape == (4, 4) else np.zeros((3, 3))
-        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
-            raise RealSenseError("depth_to_color must be a 4x4 rigid transform (metres)")
+        try:
+            depth_to_color = rigid_transform(depth_to_color, "depth_to_color")
+        except FrameError as exc:
+            raise RealSenseError(f"{exc} (metres)") from None
     kept = 0
     for attempt in range(3):
         _record_frames(rs, todo, path, fps, 0.02 * 3**attempt, depth_to_color)
