@@ -13,6 +13,8 @@ ORDER = [
     "learn.py",
     "shape_fit.py",
     "perception.py",
+    "segmentation.py",
+    "real_frames.py",
     "grasp_transfer.py",
     "grasp_success.py",
     "service.py",

@@ -208,3 +208,94 @@ def tabletop_scene(
     el = np.radians(elevation_deg)
     eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     return render(objects, camera, look_at(eye, np.array([0.0, 0.0, 0.03])), rng, noise=noise)
+
+
+LIES_DOWN = ("bottle", "can", "box")  # shapes that also lie on their side in clutter
+
+
+def _footprint(mesh: trimesh.Trimesh) -> np.ndarray:
+    """The mesh's vertices projected on the table (V, 2), a few hundred of them."""
+    v = mesh.vertices[:, :2]
+    return v[:: max(1, len(v) // 400)]
+
+
+def clutter_scene(
+    categories: list[str],
+    seed: int = 0,
+    camera: CameraIntrinsics = D435_640,
+    distance: float = 0.8,
+    elevation_deg: float = 55.0,
+    max_gap_m: float = 0.01,
+    p_lying: float = 0.35,
+    p_stacked: float = 0.3,
+    noise: bool = True,
+) -> Scene:
+    """Cluttered objects with ground truth: each placed 0 to ``max_gap_m`` from one already
+    on the table (touching, or nearly), some lying on their side, and a small one now and then
+    standing on top of a box. Same renderer and noise model as :func:`tabletop_scene`."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    placed: list[SceneObject] = []
+    for cat in categories:
+        mesh = make_object(cat, procedural.HELD_OUT_SEED_START + int(rng.integers(0, 10_000)))
+        base = np.eye(4)
+        if cat in LIES_DOWN and rng.random() < p_lying:
+            base[:3, :3] = axis_angle([1, 0, 0], np.pi / 2)
+        yaw = np.eye(4)
+        yaw[:3, :3] = axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
+        oriented = mesh.copy()
+        oriented.apply_transform(yaw @ base)
+        lift = -oriented.bounds[0, 2]
+        boxes = [o for o in placed if o.category == "box" and o.mesh.extents[2] < 0.12]
+        stack = (
+            boxes
+            and cat in ("can", "cup", "mug", "bottle")
+            and rng.random() < p_stacked
+            and not any(o.mesh.bounds[0, 2] > 0.01 for o in placed if o is boxes[-1])
+        )
+        pose = None
+        if stack:
+            support = boxes[int(rng.integers(len(boxes)))]
+            centre = support.mesh.bounds.mean(0)[:2]
+            pose = yaw @ base
+            pose[:3, 3] = [centre[0], centre[1], lift + support.mesh.bounds[1, 2]]
+        else:
+            own = _footprint(oriented)
+            others = [_footprint(o.mesh) for o in placed if o.mesh.bounds[0, 2] < 0.01]
+            gap = rng.uniform(0.0, max_gap_m)
+            xy: np.ndarray | None = None
+            for _ in range(50):
+                if not others:
+                    xy = rng.uniform(-0.05, 0.05, 2)
+                else:
+                    anchor = others[int(rng.integers(len(others)))].mean(0)
+                    direction = axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))[:2, 0]
+                    # slide out from the anchor until the footprints are ``gap`` apart
+                    tree = cKDTree(np.vstack(others))
+                    xy = None
+                    for r in np.arange(0.0, 0.4, 0.002):
+                        d = tree.query(own + anchor + r * direction)[0].min()
+                        if d >= gap:
+                            xy = anchor + r * direction
+                            break
+                    if xy is None:
+                        continue
+                assert xy is not None
+                placed_pose = yaw @ base
+                placed_pose[:3, 3] = [xy[0], xy[1], lift]
+                pose = placed_pose
+                break
+        if pose is None:
+            continue
+        world = mesh.copy()
+        world.apply_transform(pose)
+        placed.append(SceneObject(cat, world, pose))
+    centre = np.mean([o.mesh.bounds.mean(0) for o in placed], axis=0) if placed else np.zeros(3)
+    az = rng.uniform(0, 2 * np.pi)
+    el = np.radians(elevation_deg)
+    eye = centre + distance * np.array(
+        [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
+    )
+    target = np.array([centre[0], centre[1], 0.03])
+    return render(placed, camera, look_at(eye, target), rng, noise=noise)

@@ -1,6 +1,7 @@
 """The perception stage: an RGB-D frame -> per-object clouds (camera frame) and the support
 plane. With a detector, its boxes (and SAM's masks, when configured) pick the objects; without
-one, the embedded geometric default (``tabletop``) does."""
+one, the embedded geometric default does: the clutter segmenter (``segmentation``), or the
+earlier tabletop one (``tabletop``, kept as the benchmarks' baseline) when asked for."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 from ..frames import RGBDFrame
 from ..models.detectors.base import Detector
 from .clouds import CloudConfig, ObjectCloud, backproject, mask_to_cloud, usable_depth
+from .segmentation import ClutterConfig, segment_clutter
 from .tabletop import SupportPlane, TabletopConfig, find_support_plane, segment_tabletop
 
 
@@ -24,7 +26,9 @@ class PerceptionResult:
 
 
 class Perception:
-    """Frame -> objects. ``detector`` and ``segmenter`` are optional backends."""
+    """Frame -> objects. ``detector`` and ``segmenter`` are optional backends. Without a
+    detector, ``default_segmenter`` picks the geometric one: ``"clutter"`` (objects that
+    touch, stack and hide each other) or ``"tabletop"`` (the earlier DBSCAN split)."""
 
     def __init__(
         self,
@@ -32,11 +36,17 @@ class Perception:
         segmenter: object | None = None,
         cloud_config: CloudConfig = CloudConfig(),
         tabletop_config: TabletopConfig = TabletopConfig(),
+        default_segmenter: str = "clutter",
+        clutter_config: ClutterConfig = ClutterConfig(),
     ):
+        if default_segmenter not in ("clutter", "tabletop"):
+            raise ValueError(f"default_segmenter: {default_segmenter!r} is not clutter or tabletop")
         self.detector = detector
         self.segmenter = segmenter
         self.cloud_config = cloud_config
         self.tabletop_config = tabletop_config
+        self.default_segmenter = default_segmenter
+        self.clutter_config = clutter_config
 
     def __call__(
         self, frame: RGBDFrame, classes: Sequence[str] | None = None, max_objects: int | None = None
@@ -45,7 +55,11 @@ class Perception:
         rng = np.random.default_rng(0)
         t0 = time.perf_counter()
         if self.detector is None:
-            seg = segment_tabletop(frame, self.tabletop_config)
+            seg = (
+                segment_clutter(frame, self.clutter_config)
+                if self.default_segmenter == "clutter"
+                else segment_tabletop(frame, self.tabletop_config)
+            )
             timings["segment_ms"] = (time.perf_counter() - t0) * 1000
             plane = seg.plane
             objects = []

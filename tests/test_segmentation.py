@@ -1,0 +1,218 @@
+"""The clutter segmenter, part by part (boundary cues, proposals, merging, verification), the
+benchmark metric, and the whole on rendered clutter and on the real annotated frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warpgrasp.frames import CameraIntrinsics, RGBDFrame
+from warpgrasp.pipelines.segmentation import segment_clutter
+from warpgrasp.pipelines.segmentation.boundaries import concave_bend, depth_steps
+from warpgrasp.pipelines.segmentation.merging import MergeConfig, adjacency, merge_parts
+from warpgrasp.pipelines.segmentation.metrics import (
+    label_image,
+    score_points,
+    score_segmentation,
+)
+from warpgrasp.pipelines.segmentation.proposals import fill_enclosed, grow_regions, seed_regions
+from warpgrasp.pipelines.segmentation.surface import organised_points
+from warpgrasp.pipelines.tabletop import segment_tabletop
+from warpgrasp.synthetic import clutter_scene
+
+CAM = CameraIntrinsics(200, 100, 300.0, 300.0, 100.0, 50.0, 0.001)
+
+
+def plane_depth(normal: np.ndarray, offset: float, cam: CameraIntrinsics = CAM) -> np.ndarray:
+    """Depth (H, W) of the plane n·x + d = 0 seen by ``cam``."""
+    u = (np.arange(cam.width) - cam.cx) / cam.fx
+    v = (np.arange(cam.height) - cam.cy) / cam.fy
+    rays = np.stack(np.broadcast_arrays(u[None, :], v[:, None], 1.0), -1)
+    return -offset / (rays @ normal)
+
+
+# -- boundary cues ---------------------------------------------------------------------------
+
+
+def test_a_slanted_plane_has_no_bend_and_no_step() -> None:
+    n = np.array([0.0, -0.7, -0.7])
+    depth = plane_depth(n / np.linalg.norm(n), 0.6)
+    pts = organised_points(depth, CAM)
+    assert concave_bend(pts, 4).max() < 0.5  # degrees; a plane is flat whatever its slant
+    assert not depth_steps(pts, 0.03, 0.01).any()
+
+
+def test_a_concave_fold_is_a_crease_and_a_convex_one_is_not() -> None:
+    # two planes at 90° meeting 0.8 m ahead: the nearer of the two is a valley (concave), the
+    # farther a ridge (convex), as a box's own edge
+    fold = np.array([0.0, 0.0, 0.8])
+    a, b = np.array([1.0, 0.0, -1.0]) / np.sqrt(2), np.array([-1.0, 0.0, -1.0]) / np.sqrt(2)
+    da, db = plane_depth(a, -a @ fold), plane_depth(b, -b @ fold)
+    bend_v = concave_bend(organised_points(np.minimum(da, db), CAM), 4)
+    bend_r = concave_bend(organised_points(np.maximum(da, db), CAM), 4)
+    mid = int(CAM.cx)
+    assert bend_v[50, mid - 1 : mid + 2].max() > 80  # measured 90°
+    assert bend_r.max() < 0.5  # convex: no boundary (measured 0)
+    assert bend_v[50, 20] < 0.5  # away from the fold, flat (measured 0)
+
+
+def test_a_depth_step_marks_both_sides_and_missing_depth_does_not() -> None:
+    depth = np.full((CAM.height, CAM.width), 0.8)
+    depth[:, 100:] = 0.6  # an object 20 cm in front
+    depth[10:20, 10:20] = 0.0  # no reading
+    steps = depth_steps(organised_points(depth, CAM), 0.03, 0.01)
+    assert steps[:, 99].all() and steps[:, 100].all()
+    assert not steps[:, :98].any() and not steps[:, 102:].any()
+
+
+# -- proposals -------------------------------------------------------------------------------
+
+
+def test_seeds_break_a_thin_bridge_and_growth_gives_the_cut_back() -> None:
+    area = np.zeros((40, 60), dtype=bool)
+    area[5:35, 5:25] = area[5:35, 35:55] = True
+    area[18:20, 25:35] = True  # a 2-pixel bridge: a gap in a cut line
+    cuts = np.zeros_like(area)
+    assert seed_regions(area, cuts, 10, erode_px=0).max() == 1
+    seeds = seed_regions(area, cuts, 10, erode_px=2)
+    assert seeds.max() == 2
+    grown = grow_regions(seeds, area, 6.0)
+    assert (grown[area] > 0).all()  # every pixel of the area belongs to a region again
+    assert len(np.unique(grown[5:35, 5:25])) == 1 and len(np.unique(grown[5:35, 35:55])) == 1
+
+
+def test_a_bowls_floor_open_at_the_front_joins_the_bowl() -> None:
+    labels = np.zeros((40, 40), dtype=np.int32)
+    labels[5:30, 5:9] = labels[5:30, 31:35] = labels[5:9, 5:35] = 1  # walls left, right, back
+    labels[36:39, 20:22] = 2  # something else, below: not enclosed by region 1
+    filled = fill_enclosed(labels)
+    assert (filled[10:29, 10:30] == 1).all()  # the floor, open towards the camera (below)
+    assert (filled[36:39, 20:22] == 2).all() and (filled[32:40, :] != 1).all()
+
+
+# -- merging ---------------------------------------------------------------------------------
+
+
+def _two_regions(part_color: tuple[int, int, int], part_low: bool):
+    labels = np.zeros((40, 60), dtype=np.int32)
+    labels[5:35, 5:40] = 1  # a body
+    labels[10:25, 40:50] = 2  # a part beside it
+    color = np.zeros((40, 60, 3), dtype=np.uint8)
+    color[labels == 1] = (200, 40, 40)
+    color[labels == 2] = part_color
+    height = np.full((40, 60), 0.05)
+    height[30:35, 5:40] = 0.005  # the body stands on the table
+    if part_low:
+        height[22:25, 40:50] = 0.005
+    return labels, color, height, np.ones((40, 60), dtype=bool)
+
+
+def test_a_part_the_colour_of_its_body_that_does_not_stand_joins_it() -> None:
+    labels, color, height, over = _two_regions((190, 38, 42), part_low=False)
+    merged = merge_parts(labels, color, height, over, MergeConfig(min_object_px=20))
+    assert merged.max() == 1
+
+
+def test_an_object_of_another_colour_resting_against_it_stays_apart() -> None:
+    labels, color, height, over = _two_regions((40, 40, 200), part_low=False)
+    assert merge_parts(labels, color, height, over, MergeConfig(min_object_px=20)).max() == 2
+
+
+def test_a_tiny_piece_joins_its_neighbour_whatever_its_colour() -> None:
+    labels, color, height, over = _two_regions((40, 40, 200), part_low=True)
+    assert merge_parts(labels, color, height, over, MergeConfig(min_object_px=200)).max() == 1
+
+
+def test_adjacency_counts_the_shared_border() -> None:
+    labels = np.zeros((10, 10), dtype=np.int32)
+    labels[:, :5], labels[:, 5:] = 1, 2
+    labels[0, 0] = 3
+    adj = adjacency(labels)
+    assert adj[(1, 2)] == 10 and adj[(1, 3)] == 2 and (2, 3) not in adj
+
+
+# -- metrics ---------------------------------------------------------------------------------
+
+
+def test_overlap_f_is_one_for_the_truth_and_drops_for_a_merge() -> None:
+    truth = np.zeros((20, 40), dtype=np.int64)
+    truth[5:15, 2:18], truth[5:15, 22:38] = 1, 2
+    perfect = score_segmentation(truth.copy(), truth)
+    assert perfect.f_measure == pytest.approx(1.0) and perfect.objects_over_75 == 1.0
+    assert perfect.boundary_f_measure == pytest.approx(1.0)
+    merged = np.where(truth > 0, 1, 0)
+    s = score_segmentation(merged, truth)
+    # one prediction matches one object: precision 160/320, recall 160/320
+    assert s.precision == pytest.approx(0.5) and s.recall == pytest.approx(0.5)
+    # the matched object's F is 2*160/(320+160) = 0.67, not over 0.75; the other is unmatched
+    assert s.objects_over_75 == 0.0
+
+
+def test_point_score_counts_alone_merged_missed_and_spurious() -> None:
+    a = np.zeros((20, 20), dtype=bool)
+    a[2:8, 2:8] = True
+    b = np.zeros_like(a)
+    b[10:18, 2:18] = True
+    c = np.zeros_like(a)
+    c[0:2, 15:20] = True
+    s = score_points([a, b, c], [(4, 4), (5, 12), (15, 12), (19, 9)], tolerance_px=0)
+    assert (s.alone, s.merged, s.missed, s.spurious) == (1, 2, 1, 1)
+
+
+# -- the whole segmenter ---------------------------------------------------------------------
+
+
+def test_rendered_clutter_beats_the_tabletop_segmenter() -> None:
+    fs_new, fs_old = [], []
+    for seed in (1, 3, 5):
+        rng = np.random.default_rng(seed)
+        cats = list(rng.choice(["mug", "box", "bottle", "bowl", "cup", "can", "plate"], 5))
+        scene = clutter_scene(cats, seed=seed)
+        truth = scene.masks + 1
+        for fn, out in ((segment_clutter, fs_new), (segment_tabletop, fs_old)):
+            out.append(score_segmentation(label_image(fn(scene.frame).masks, truth.shape), truth))
+    f_new = np.mean([s.f_measure for s in fs_new])
+    f_old = np.mean([s.f_measure for s in fs_old])
+    assert f_new > 0.82, f_new  # measured 0.92 on these seeds
+    assert f_new > f_old + 0.2, (f_new, f_old)  # tabletop merges touching objects
+
+
+def test_a_frame_without_a_table_gives_no_objects() -> None:
+    blank = RGBDFrame(np.zeros((100, 200, 3), np.uint8), np.zeros((100, 200), np.uint16), CAM)
+    assert segment_clutter(blank).masks == []
+
+
+@pytest.mark.shared_data
+def test_real_annotated_frames(shared_data: Path) -> None:
+    ann = json.loads((shared_data / "annotations.json").read_text())
+    alone = objects = 0
+    for name, objs in ann.items():
+        if name.startswith("_"):
+            continue
+        frame = RGBDFrame.load(shared_data / "frames" / name)
+        masks = segment_clutter(frame).masks
+        s = score_points(masks, [tuple(o["xy"]) for o in objs])
+        alone += s.alone
+        objects += s.objects
+        for j, o in enumerate(objs):
+            if "bowl" in o["ok"]:  # a bowl's middle pixel is inside its own mask
+                assert s.owner[j] >= 0, (name, o["what"])
+    assert objects == 43
+    assert alone >= 34, alone  # measured 36 of 43 (the tabletop segmenter: 22)
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_osd_learn_scenes(shared_data: Path) -> None:
+    from PIL import Image
+
+    scenes = sorted((shared_data / "osd_learn").glob("*/labels.png"))[::5]
+    fs = []
+    for lp in scenes:
+        truth = np.array(Image.open(lp)).astype(np.int64)
+        masks = segment_clutter(RGBDFrame.load(lp.parent)).masks
+        fs.append(score_segmentation(label_image(masks, truth.shape), truth).f_measure)
+    assert np.mean(fs) > 0.8, np.mean(fs)  # measured 0.88 on these 9 (all 45: 0.875)

@@ -1,0 +1,102 @@
+"""The embedded default segmenter for cluttered tables, no weights. Its parts, in order:
+
+- ``support``: the table's plane and how high each pixel stands above it;
+- ``surface`` and ``boundaries``: the frame as an organised surface, and where objects meet
+  (depth steps, concave creases);
+- ``proposals``: regions of what stands on the table, cut along those boundaries;
+- ``merging``: parts of one object joined (a bowl's inside, a mug's handle);
+- ``verification``: only what stands on the table, or rests on what does, is an object;
+- ``metrics``: the unseen-object segmentation protocol, for the benchmarks and tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...frames import RGBDFrame
+from ..tabletop import SupportPlane, TabletopConfig, _flat_objects
+from .boundaries import concave_bend, depth_steps
+from .merging import MergeConfig, merge_parts
+from .proposals import fill_enclosed, grow_regions, seed_regions
+from .support import WorkSurface, find_work_surface
+from .surface import organised_points, pixel_baseline, smooth_depth
+from .verification import VerifyConfig, verify_objects
+
+
+@dataclass(frozen=True)
+class ClutterConfig:
+    table: TabletopConfig = field(default_factory=TabletopConfig)
+    merge: MergeConfig = field(default_factory=MergeConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    smooth_px: int = 5  # median window before the boundary cues
+    crease_baseline_m: float = 0.01  # the bend is measured over this much surface
+    crease_deg: float = 35.0  # a concave bend sharper than this separates two objects
+    step_relative: float = 0.03  # a depth step of this share of the depth separates two objects
+    step_min_m: float = 0.01
+    seed_erode_px: int = 2  # seeds shrink by this much before labelling (640x480)
+    grow_px: float = 6.0  # cut lines and missing pixels join a region this close (640x480)
+
+
+@dataclass
+class ClutterSegmentation:
+    plane: SupportPlane | None
+    masks: list[np.ndarray]  # per object (H, W) bool, largest first
+    surface: WorkSurface | None = None
+
+
+def segment_clutter(
+    frame: RGBDFrame, config: ClutterConfig = ClutterConfig()
+) -> ClutterSegmentation:
+    """Object masks of everything standing on the table, on another object, or lying flat."""
+    h, w = frame.depth.shape
+    px = w / 640.0  # pixel sizes are set for 640x480 and scale with the image
+    raw = organised_points(frame.depth_m, frame.camera)
+    surface = find_work_surface(raw, frame.camera, config.table)
+    if surface is None:
+        return ClutterSegmentation(None, [])
+    height = surface.height
+    with np.errstate(invalid="ignore"):
+        area = (
+            (height > surface.noise_floor)
+            & (height < config.table.max_height_m)
+            & surface.near_table
+        )
+    cuts = np.zeros_like(area)
+    step = 2
+    if area.any():
+        # the cues only matter where objects are: computed in the box around them
+        ys, xs = np.nonzero(area)
+        pad = 16
+        box = (
+            slice(max(0, ys.min() - pad), min(h, ys.max() + pad + 1)),
+            slice(max(0, xs.min() - pad), min(w, xs.max() + pad + 1)),
+        )
+        depth = smooth_depth(frame.depth_m[box], config.smooth_px)
+        smooth = organised_points(depth, frame.camera, offset=(box[0].start, box[1].start))
+        step = pixel_baseline(smooth[..., 2][area[box]], frame.camera, config.crease_baseline_m)
+        cuts[box] = depth_steps(smooth, config.step_relative, config.step_min_m)
+        cuts[box] |= concave_bend(smooth, step) > config.crease_deg
+    min_px = round(config.merge.min_object_px * px * px)
+    labels = seed_regions(area, cuts, min_px // 3, max(1, round(config.seed_erode_px * px)))
+    missing = frame.depth == 0
+    # a crease band is as wide as the baseline it was measured over: grow across all of it
+    labels = grow_regions(labels, area | missing, max(config.grow_px * px, float(step)))
+    labels = fill_enclosed(labels)
+    labels = merge_parts(labels, frame.color, height, surface.over_table, config.merge, min_px)
+    masks = verify_objects(labels, raw, surface, frame.color, config.verify)
+    flat = _flat_objects_here(frame, surface, masks, config.table)
+    return ClutterSegmentation(surface.plane, masks + flat, surface)
+
+
+def _flat_objects_here(
+    frame: RGBDFrame, surface: WorkSurface, found: list[np.ndarray], config: TabletopConfig
+) -> list[np.ndarray]:
+    """Objects lying flat, found by colour as the tabletop segmenter does."""
+    valid = np.isfinite(surface.height.ravel())
+    pix = np.flatnonzero(valid)
+    raw = organised_points(frame.depth_m, frame.camera).reshape(-1, 3)[pix]
+    return _flat_objects(
+        frame, raw, pix, surface.height.ravel()[pix], surface.over_table.ravel()[pix], found, config
+    )

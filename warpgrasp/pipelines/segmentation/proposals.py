@@ -1,0 +1,59 @@
+"""Object proposals: the pixels standing above the table, cut along the boundary cues, as
+connected regions; then every uncut pixel of the object area (the cut lines themselves, pixels
+with no depth inside an object, a bowl's floor) given to the region it belongs to."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+
+def seed_regions(
+    area: np.ndarray, cuts: np.ndarray, min_pixels: int, erode_px: int = 0
+) -> np.ndarray:
+    """Connected regions of ``area & ~cuts``, first eroded by ``erode_px`` so that a bridge a
+    few pixels wide (a gap in a cut line) does not join two objects, with at least
+    ``min_pixels`` pixels, labelled 1..n largest first, 0 elsewhere (H, W) int32."""
+    inner = area & ~cuts
+    if erode_px > 0:
+        inner = ndimage.binary_erosion(inner, iterations=erode_px)
+    lab, n = ndimage.label(inner)
+    if n == 0:
+        return lab.astype(np.int32)
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    keep = np.flatnonzero(sizes >= min_pixels)
+    order = keep[np.argsort(-sizes[keep], kind="stable")]
+    relabel = np.zeros(n + 1, dtype=np.int32)
+    relabel[order] = np.arange(1, len(order) + 1)
+    return relabel[lab]
+
+
+def grow_regions(labels: np.ndarray, into: np.ndarray, max_px: float) -> np.ndarray:
+    """Give each pixel of ``into`` (H, W) bool that has no label the label of the nearest
+    labelled pixel within ``max_px`` pixels (H, W) int32. Pixels already labelled keep theirs."""
+    if not labels.any():
+        return labels
+    dist, (iy, ix) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    grown = labels[iy, ix]
+    take = (labels == 0) & into & (dist <= max_px)
+    return np.where(take, grown, labels).astype(np.int32)
+
+
+def fill_enclosed(labels: np.ndarray) -> np.ndarray:
+    """Unlabelled pixels that one region closes in on the left, the right and from above in
+    the image join it: a bowl's or cup's floor, which stands within the table's noise and
+    whose ring the camera sees open at the front, where the wall is low; a patch without depth
+    on a can. (Held by another region, a pixel stays; the gap between a mug's handle and its
+    body is filled too, a few pixels the masks of unseen-object benchmarks leave out.)"""
+    out = labels.copy()
+    for k, box in enumerate(ndimage.find_objects(labels), start=1):
+        if box is None:
+            continue
+        region = labels[box] == k
+        left = np.maximum.accumulate(region, axis=1)
+        right = np.maximum.accumulate(region[:, ::-1], axis=1)[:, ::-1]
+        above = np.maximum.accumulate(region, axis=0)
+        enclosed = left & right & above & ~region & (labels[box] == 0)
+        out[box][enclosed] = k
+    return out

@@ -1,0 +1,68 @@
+"""The work surface: the support plane, how high every pixel stands above it, which pixels
+lie over the table (objects may stand there) and which are the table itself."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...frames import CameraIntrinsics
+from ..tabletop import (
+    SupportPlane,
+    TabletopConfig,
+    _over,
+    _plane_frame,
+    _table_region,
+    find_support_plane,
+)
+
+
+@dataclass
+class WorkSurface:
+    plane: SupportPlane
+    height: np.ndarray  # (H, W) metres above the plane, NaN where depth is missing
+    table: np.ndarray  # (H, W) bool: on the plane, within its noise
+    over_table: np.ndarray  # (H, W) bool: above the plane and over the table's extent
+    near_table: np.ndarray  # (H, W) bool: over the table or within an object's reach of it
+    noise_floor: np.ndarray  # (H, W) metres: heights below this are the table's noise
+
+
+def find_work_surface(
+    points: np.ndarray, camera: CameraIntrinsics, config: TabletopConfig
+) -> WorkSurface | None:
+    """The table under the objects (``points``: (H, W, 3) organised, NaN where missing), or
+    None when no plane faces the camera."""
+    h, w = points.shape[:2]
+    flat = points.reshape(-1, 3)
+    valid = np.isfinite(flat[:, 2]) & (flat[:, 2] <= config.max_depth_m)
+    pts = flat[valid]
+    if len(pts) < 100:
+        return None
+    plane = find_support_plane(pts, config)
+    if plane is None:
+        return None
+    height = np.full(h * w, np.nan)
+    height[valid] = plane.height(pts)
+    basis = _plane_frame(plane.normal)
+    planar = pts @ basis.T
+    is_table = np.abs(height[valid]) <= config.plane_threshold_m
+    grid, lo = _table_region(planar[is_table], config.table_cell_m, config.support_margin_m)
+    over = np.zeros(h * w, dtype=bool)
+    over[valid] = _over(grid, lo, planar, config.table_cell_m)
+    near = np.zeros(h * w, dtype=bool)
+    near[valid] = _over(grid, lo, planar, config.table_cell_m, config.object_reach_m)
+    z = np.nan_to_num(flat[:, 2])
+    noise = np.maximum(
+        config.min_height_m, config.min_height_m * 0.25 + 2.0 * config.noise_per_m2 * z**2
+    )
+    table = np.zeros(h * w, dtype=bool)
+    table[valid] = is_table
+    return WorkSurface(
+        plane,
+        height.reshape(h, w),
+        table.reshape(h, w),
+        over.reshape(h, w),
+        near.reshape(h, w),
+        noise.reshape(h, w),
+    )

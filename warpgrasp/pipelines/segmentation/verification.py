@@ -1,0 +1,123 @@
+"""Which proposals are objects on the work surface: each must stand on the table, or rest on
+another object that does (a can on a tin, a shaker in a bowl); it must rise above the table's
+noise, differ from the table where it is low, and be of a size a hand could move. What floats
+(an arm reaching over from behind the table) or is as large as furniture (a bin's wall, a
+shelf) is not reported."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ..tabletop import _contrast
+from .support import WorkSurface
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    max_base_height_m: float = 0.045  # an object's lowest seen points are this close to the table
+    min_base_pixels: int = 10
+    rest_gap_m: float = 0.02  # a resting object's base is this close to its support's points
+    max_extent_m: float = 0.6  # wider than this along the table: furniture, not an object
+    min_top_height_m: float = 0.011
+    noise_per_m2: float = 0.004
+    # objects lower than this must also differ in colour from the table around them: a low
+    # patch that looks like the table is its depth noise (dark or shiny spots)
+    low_object_m: float = 0.02
+    min_contrast: float = 25.0
+
+
+def _grown(box: tuple[slice, slice], pad: int, shape: tuple[int, ...]) -> tuple[slice, slice]:
+    return (
+        slice(max(0, box[0].start - pad), min(shape[0], box[0].stop + pad)),
+        slice(max(0, box[1].start - pad), min(shape[1], box[1].stop + pad)),
+    )
+
+
+def _extent_along_table(points: np.ndarray, normal: np.ndarray) -> float:
+    flat = points - np.outer(points @ normal, normal)
+    lo, hi = np.percentile(flat, [2, 98], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def verify_objects(
+    labels: np.ndarray,
+    points: np.ndarray,
+    surface: WorkSurface,
+    color: np.ndarray,
+    config: VerifyConfig = VerifyConfig(),
+) -> list[np.ndarray]:
+    """Masks (H, W) bool of the regions of ``labels`` (1..n) that are objects, in label
+    order. ``points``: (H, W, 3) organised, NaN where depth is missing."""
+    n = int(labels.max())
+    boxes = ndimage.find_objects(labels)
+    standing = np.zeros(n + 1, dtype=bool)
+    plausible = np.zeros(n + 1, dtype=bool)
+    for k in range(1, n + 1):
+        box = boxes[k - 1]
+        if box is None:
+            continue
+        m = labels[box] == k
+        hk = surface.height[box][m]
+        ok = np.isfinite(hk)
+        if ok.sum() < config.min_base_pixels:
+            continue
+        pk = points[box][m][ok]
+        zmed = float(np.median(pk[:, 2]))
+        min_top = max(config.min_top_height_m, 4.0 * config.noise_per_m2 * zmed * zmed)
+        top = float(np.percentile(hk[ok], 95))
+        if top < min_top:
+            continue
+        if _extent_along_table(pk, surface.plane.normal) > config.max_extent_m:
+            continue
+        if top < config.low_object_m:
+            mask = np.zeros(labels.shape, dtype=bool)
+            mask[box] = m
+            if _contrast(color, mask) < config.min_contrast:
+                continue
+        plausible[k] = True
+        base = (hk < config.max_base_height_m) & surface.over_table[box][m]
+        standing[k] = int(base.sum()) >= config.min_base_pixels
+    # resting on a standing object, or on one that rests in turn: one pass per level of stacking
+    supported = standing.copy()
+    for _ in range(3):
+        for k in map(int, np.flatnonzero(plausible & ~supported)):
+            supported[k] = _rests_on_neighbour(
+                int(k), labels, boxes, points, surface, supported, config
+            )
+    return [labels == k for k in range(1, n + 1) if supported[k] and plausible[k]]
+
+
+def _rests_on_neighbour(
+    k: int,
+    labels: np.ndarray,
+    boxes: list,
+    points: np.ndarray,
+    surface: WorkSurface,
+    supported: np.ndarray,
+    config: VerifyConfig,
+) -> bool:
+    """Do the lowest tenth of region k's points lie within ``rest_gap_m`` of a supported
+    neighbour's points (median nearest distance)?"""
+    box = _grown(boxes[k - 1], 8, labels.shape)
+    lab = labels[box]
+    m = lab == k
+    hk = surface.height[box][m]
+    ok = np.isfinite(hk)
+    low = points[box][m][ok & (hk <= np.percentile(hk[ok], 10))]
+    ring = ndimage.binary_dilation(m, iterations=6) & ~m
+    for j in np.unique(lab[ring]):
+        if j == 0 or j == k or not supported[j]:
+            continue
+        jbox = boxes[j - 1]
+        other = points[jbox][labels[jbox] == j]
+        other = other[np.isfinite(other[:, 2])]
+        if len(other) == 0:
+            continue
+        d, _ = cKDTree(other).query(low, k=1)
+        if float(np.median(d)) <= config.rest_gap_m:
+            return True
+    return False
