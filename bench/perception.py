@@ -17,7 +17,7 @@ from PIL import Image, ImageDraw
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.report import REPORT, SHARED_DATA, machine, table, write_section
+from bench.report import REPORT, SHARED_DATA, contact_sheet, machine, table, write_section
 from warpgrasp.frames import RGBDFrame
 from warpgrasp.pipelines.clouds import backproject
 from warpgrasp.pipelines.perception import Perception
@@ -105,12 +105,7 @@ def main() -> None:
         rows,
     )
     print(text)
-    pic_path = REPORT.parent / "perception_masks.png"
-    if pics:
-        sheet = Image.new("RGB", (480 * len(pics), 360))
-        for i, p in enumerate(pics):
-            sheet.paste(p, (480 * i, 0))
-        sheet.save(pic_path)
+    contact_sheet(pics, REPORT.parent / "perception_masks.png")
     write_section(
         "perception",
         f"""## Perception: the embedded default (`bench/perception.py`)

@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.perception import overlay
-from bench.report import REPORT, SHARED_DATA, machine, table, write_section
+from bench.report import REPORT, SHARED_DATA, contact_sheet, machine, table, write_section
 from warpgrasp.frames import RGBDFrame
 from warpgrasp.pipelines.perception import Perception
 from warpgrasp.pipelines.segmentation.metrics import score_points
@@ -54,7 +53,7 @@ def main() -> None:
                 [seg, name, f"{frame.camera.width}x{frame.camera.height}", *counts, f"{secs:.2f}"]
             )
             if seg == "clutter" and name in PICTURED:
-                pics.append(overlay(frame, [o.mask for o in res.objects]).resize((640, 480)))
+                pics.append(overlay(frame, [o.mask for o in res.objects]).resize((480, 360)))
         rows.append([f"**{seg}, all**", "", "", *total, f"median {np.median(times):.2f}"])
     text = table(
         [
@@ -71,12 +70,7 @@ def main() -> None:
         rows,
     )
     print(text)
-    pic = REPORT.parent / "real_clutter_masks.png"
-    if pics:
-        sheet = Image.new("RGB", (640 * len(pics), 480))
-        for i, p in enumerate(pics):
-            sheet.paste(p, (640 * i, 0))
-        sheet.save(pic)
+    contact_sheet(pics, REPORT.parent / "real_clutter_masks.png")
     write_section(
         "real_frames",
         f"""## Real annotated frames (`bench/real_frames.py`)

@@ -59,6 +59,19 @@ def write_section(name: str, body: str) -> None:
     REPORT.write_text(text)
 
 
+def contact_sheet(pictures: list, path: Path) -> None:
+    """Pictures of one size side by side in one PNG (nothing written when there are none)."""
+    from PIL import Image
+
+    if not pictures:
+        return
+    w, h = pictures[0].size
+    sheet = Image.new("RGB", (w * len(pictures), h))
+    for i, p in enumerate(pictures):
+        sheet.paste(p, (w * i, 0))
+    sheet.save(path)
+
+
 def table(header: list[str], rows: list[list[object]]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]

@@ -180,9 +180,13 @@ def test_rendered_clutter_beats_the_tabletop_segmenter() -> None:
     assert f_new > f_old + 0.2, (f_new, f_old)  # tabletop merges touching objects
 
 
-def test_a_frame_without_a_table_gives_no_objects() -> None:
-    blank = RGBDFrame(np.zeros((100, 200, 3), np.uint8), np.zeros((100, 200), np.uint16), CAM)
-    assert segment_clutter(blank).masks == []
+def test_a_wall_or_a_few_readings_give_no_objects() -> None:
+    color = np.full((CAM.height, CAM.width, 3), 128, np.uint8)
+    wall = np.full((CAM.height, CAM.width), 900, np.uint16)  # a wall facing the camera
+    assert segment_clutter(RGBDFrame(color, wall, CAM)).masks == []
+    sparse = np.zeros_like(wall)
+    sparse[::7, ::9] = 700  # scattered readings, nothing connected
+    assert segment_clutter(RGBDFrame(color, sparse, CAM)).masks == []
 
 
 @pytest.mark.shared_data

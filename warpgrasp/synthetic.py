@@ -204,10 +204,19 @@ def tabletop_scene(
     """A ready-made scene: the objects on a table, a camera ``distance`` away looking down."""
     rng = np.random.default_rng(seed)
     objects = place_objects(categories, rng)
-    az = rng.uniform(0, 2 * np.pi)
+    pose = orbit_camera(np.zeros(2), distance, elevation_deg, rng.uniform(0, 2 * np.pi))
+    return render(objects, camera, pose, rng, noise=noise)
+
+
+def orbit_camera(
+    centre_xy: np.ndarray, distance: float, elevation_deg: float, azimuth: float
+) -> np.ndarray:
+    """Camera -> world pose of a camera ``distance`` from the table point ``centre_xy``, at
+    ``elevation_deg`` above the table and ``azimuth`` around it, looking 3 cm above the point."""
     el = np.radians(elevation_deg)
-    eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    return render(objects, camera, look_at(eye, np.array([0.0, 0.0, 0.03])), rng, noise=noise)
+    offset = np.array([np.cos(el) * np.cos(azimuth), np.cos(el) * np.sin(azimuth), np.sin(el)])
+    base = np.array([centre_xy[0], centre_xy[1], 0.0])
+    return look_at(base + distance * offset, base + np.array([0.0, 0.0, 0.03]))
 
 
 LIES_DOWN = ("bottle", "can", "box")  # shapes that also lie on their side in clutter
@@ -292,10 +301,5 @@ def clutter_scene(
         world.apply_transform(pose)
         placed.append(SceneObject(cat, world, pose))
     centre = np.mean([o.mesh.bounds.mean(0) for o in placed], axis=0) if placed else np.zeros(3)
-    az = rng.uniform(0, 2 * np.pi)
-    el = np.radians(elevation_deg)
-    eye = centre + distance * np.array(
-        [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
-    )
-    target = np.array([centre[0], centre[1], 0.03])
-    return render(placed, camera, look_at(eye, target), rng, noise=noise)
+    pose = orbit_camera(centre[:2], distance, elevation_deg, rng.uniform(0, 2 * np.pi))
+    return render(placed, camera, pose, rng, noise=noise)

@@ -40,7 +40,7 @@ class TabletopConfig:
     low_object_m: float = 0.02  # objects lower than this must also differ in colour from the table
     min_contrast: float = 25.0  # RGB distance between a low object and the table around it
     split_min_fraction: float = 0.2  # an image-disconnected part this large becomes its own object
-    # objects lying flat, found by colour (see _flat_objects): their median depth this much
+    # objects lying flat, found by colour (see flat_objects): their median depth this much
     # above the table around them, and this large
     flat_min_rise_m: float = 0.0025
     flat_min_area_m2: float = 0.0004  # 4 cm²
@@ -67,7 +67,7 @@ class TabletopSegmentation:
     masks: list[np.ndarray]  # per object (H, W) bool
 
 
-def _plane_frame(normal: np.ndarray) -> np.ndarray:
+def plane_basis(normal: np.ndarray) -> np.ndarray:
     """Two unit vectors (2, 3) spanning the plane."""
     a = np.eye(3)[np.argmin(np.abs(normal))]
     e1 = np.cross(normal, a)
@@ -129,7 +129,15 @@ def _refine_plane(
     return SupportPlane(n, d, int((np.abs(points @ n + d) <= threshold).sum()))
 
 
-def _table_region(
+def height_noise_floor(z: np.ndarray, config: TabletopConfig) -> np.ndarray:
+    """The height above the plane (same shape as ``z``, the points' depth) below which a
+    point is the table's noise: stereo depth noise grows with the square of the distance."""
+    return np.maximum(
+        config.min_height_m, config.min_height_m * 0.25 + 2.0 * config.noise_per_m2 * z**2
+    )
+
+
+def table_region(
     points_2d: np.ndarray, cell: float, margin: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Occupancy grid of the table (holes where objects occlude it filled), dilated by margin."""
@@ -147,7 +155,7 @@ def _table_region(
     return grid, lo
 
 
-def _over(
+def over_grid(
     grid: np.ndarray, lo: np.ndarray, points_2d: np.ndarray, cell: float, reach: float = 0.0
 ) -> np.ndarray:
     """Which points (P, 2 in the table's plane) lie over the table grid, or within ``reach``
@@ -188,7 +196,7 @@ def _masks_from_pixels(
     return out
 
 
-def _contrast(color: np.ndarray, mask: np.ndarray, ring_px: int = 6) -> float:
+def colour_contrast(color: np.ndarray, mask: np.ndarray, ring_px: int = 6) -> float:
     """RGB distance between the median colour inside a mask and in a ring around it."""
     ys, xs = np.nonzero(mask)
     y0, y1 = max(0, ys.min() - ring_px - 1), min(mask.shape[0], ys.max() + ring_px + 2)
@@ -232,23 +240,20 @@ def segment_tabletop(
     if plane is None:
         return TabletopSegmentation(None, labels.reshape(h, w), [])
     height = plane.height(pts)
-    basis = _plane_frame(plane.normal)
+    basis = plane_basis(plane.normal)
     table = np.abs(height) <= config.plane_threshold_m
-    grid, lo = _table_region(pts[table] @ basis.T, config.table_cell_m, config.support_margin_m)
-    threshold = np.maximum(
-        config.min_height_m, config.min_height_m * 0.25 + 2.0 * config.noise_per_m2 * pts[:, 2] ** 2
-    )
-    above = (height > threshold) & (height < config.max_height_m)
+    grid, lo = table_region(pts[table] @ basis.T, config.table_cell_m, config.support_margin_m)
+    above = (height > height_noise_floor(pts[:, 2], config)) & (height < config.max_height_m)
     above &= ~flying_pixels(depth, 0.03).ravel()[pix]
     cand = np.flatnonzero(above)
     # Near the table for clustering; each cluster must then stand on the table (below). A tall
     # object at the far edge of the view hides all the table around and under it, so its own
     # points need not lie over table seen in this frame; its base does.
     planar = pts @ basis.T
-    over_table = _over(grid, lo, planar, config.table_cell_m)
-    cand = cand[_over(grid, lo, planar[cand], config.table_cell_m, config.object_reach_m)]
+    over_table = over_grid(grid, lo, planar, config.table_cell_m)
+    cand = cand[over_grid(grid, lo, planar[cand], config.table_cell_m, config.object_reach_m)]
     masks = _standing_objects(frame, pts, pix, height, cand, over_table[cand], plane, config)
-    masks += _flat_objects(frame, pts, pix, height, over_table, masks, config)
+    masks += flat_objects(frame, pts, pix, height, over_table, masks, config)
     out = labels.reshape(h, w)
     for i, m in enumerate(masks):
         out[m & (out < 0)] = i
@@ -302,14 +307,14 @@ def _standing_objects(
             # table (dark or shiny spots), not an object lying on it
             if (
                 np.percentile(hk, 95) < config.low_object_m
-                and _contrast(frame.color, mask) < config.min_contrast
+                and colour_contrast(frame.color, mask) < config.min_contrast
             ):
                 continue
             masks.append(mask)
     return masks
 
 
-def _flat_objects(
+def flat_objects(
     frame: RGBDFrame,
     pts: np.ndarray,
     pix: np.ndarray,

@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...frames import RGBDFrame
-from ..tabletop import SupportPlane, TabletopConfig, _flat_objects
+from ..tabletop import SupportPlane, TabletopConfig, flat_objects
 from .boundaries import concave_bend, depth_steps
 from .merging import MergeConfig, merge_parts
 from .proposals import fill_enclosed, grow_regions, seed_regions
-from .support import WorkSurface, find_work_surface
+from .support import find_work_surface
 from .surface import organised_points, pixel_baseline, smooth_depth
 from .verification import VerifyConfig, verify_objects
 
@@ -42,8 +42,7 @@ class ClutterConfig:
 @dataclass
 class ClutterSegmentation:
     plane: SupportPlane | None
-    masks: list[np.ndarray]  # per object (H, W) bool, largest first
-    surface: WorkSurface | None = None
+    masks: list[np.ndarray]  # per object (H, W) bool
 
 
 def segment_clutter(
@@ -53,7 +52,7 @@ def segment_clutter(
     h, w = frame.depth.shape
     px = w / 640.0  # pixel sizes are set for 640x480 and scale with the image
     raw = organised_points(frame.depth_m, frame.camera)
-    surface = find_work_surface(raw, frame.camera, config.table)
+    surface = find_work_surface(raw, config.table)
     if surface is None:
         return ClutterSegmentation(None, [])
     height = surface.height
@@ -85,18 +84,16 @@ def segment_clutter(
     labels = grow_regions(labels, area | missing, max(config.grow_px * px, float(step)))
     labels = fill_enclosed(labels)
     labels = merge_parts(labels, frame.color, height, surface.over_table, config.merge, min_px)
-    masks = verify_objects(labels, raw, surface, frame.color, config.verify)
-    flat = _flat_objects_here(frame, surface, masks, config.table)
-    return ClutterSegmentation(surface.plane, masks + flat, surface)
-
-
-def _flat_objects_here(
-    frame: RGBDFrame, surface: WorkSurface, found: list[np.ndarray], config: TabletopConfig
-) -> list[np.ndarray]:
-    """Objects lying flat, found by colour as the tabletop segmenter does."""
-    valid = np.isfinite(surface.height.ravel())
-    pix = np.flatnonzero(valid)
-    raw = organised_points(frame.depth_m, frame.camera).reshape(-1, 3)[pix]
-    return _flat_objects(
-        frame, raw, pix, surface.height.ravel()[pix], surface.over_table.ravel()[pix], found, config
+    masks = verify_objects(labels, raw, surface, frame.color, config.table, config.verify)
+    # objects lying flat, found by colour as the tabletop segmenter finds them
+    valid = np.flatnonzero(np.isfinite(height.ravel()))
+    flat = flat_objects(
+        frame,
+        raw.reshape(-1, 3)[valid],
+        valid,
+        height.ravel()[valid],
+        surface.over_table.ravel()[valid],
+        masks,
+        config.table,
     )
+    return ClutterSegmentation(surface.plane, masks + flat)

@@ -7,14 +7,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...frames import CameraIntrinsics
 from ..tabletop import (
     SupportPlane,
     TabletopConfig,
-    _over,
-    _plane_frame,
-    _table_region,
     find_support_plane,
+    height_noise_floor,
+    over_grid,
+    plane_basis,
+    table_region,
 )
 
 
@@ -28,9 +28,7 @@ class WorkSurface:
     noise_floor: np.ndarray  # (H, W) metres: heights below this are the table's noise
 
 
-def find_work_surface(
-    points: np.ndarray, camera: CameraIntrinsics, config: TabletopConfig
-) -> WorkSurface | None:
+def find_work_surface(points: np.ndarray, config: TabletopConfig) -> WorkSurface | None:
     """The table under the objects (``points``: (H, W, 3) organised, NaN where missing), or
     None when no plane faces the camera."""
     h, w = points.shape[:2]
@@ -44,18 +42,15 @@ def find_work_surface(
         return None
     height = np.full(h * w, np.nan)
     height[valid] = plane.height(pts)
-    basis = _plane_frame(plane.normal)
+    basis = plane_basis(plane.normal)
     planar = pts @ basis.T
     is_table = np.abs(height[valid]) <= config.plane_threshold_m
-    grid, lo = _table_region(planar[is_table], config.table_cell_m, config.support_margin_m)
+    grid, lo = table_region(planar[is_table], config.table_cell_m, config.support_margin_m)
     over = np.zeros(h * w, dtype=bool)
-    over[valid] = _over(grid, lo, planar, config.table_cell_m)
+    over[valid] = over_grid(grid, lo, planar, config.table_cell_m)
     near = np.zeros(h * w, dtype=bool)
-    near[valid] = _over(grid, lo, planar, config.table_cell_m, config.object_reach_m)
-    z = np.nan_to_num(flat[:, 2])
-    noise = np.maximum(
-        config.min_height_m, config.min_height_m * 0.25 + 2.0 * config.noise_per_m2 * z**2
-    )
+    near[valid] = over_grid(grid, lo, planar, config.table_cell_m, config.object_reach_m)
+    noise = height_noise_floor(np.nan_to_num(flat[:, 2]), config)
     table = np.zeros(h * w, dtype=bool)
     table[valid] = is_table
     return WorkSurface(

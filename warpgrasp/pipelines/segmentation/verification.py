@@ -12,22 +12,17 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ..tabletop import _contrast
+from ..tabletop import TabletopConfig, colour_contrast
 from .support import WorkSurface
 
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    max_base_height_m: float = 0.045  # an object's lowest seen points are this close to the table
-    min_base_pixels: int = 10
+    """What the tabletop segmenter does not decide; the base, height and contrast thresholds
+    are the :class:`TabletopConfig`'s, shared by both segmenters."""
+
     rest_gap_m: float = 0.02  # a resting object's base is this close to its support's points
     max_extent_m: float = 0.6  # wider than this along the table: furniture, not an object
-    min_top_height_m: float = 0.011
-    noise_per_m2: float = 0.004
-    # objects lower than this must also differ in colour from the table around them: a low
-    # patch that looks like the table is its depth noise (dark or shiny spots)
-    low_object_m: float = 0.02
-    min_contrast: float = 25.0
 
 
 def _grown(box: tuple[slice, slice], pad: int, shape: tuple[int, ...]) -> tuple[slice, slice]:
@@ -48,10 +43,13 @@ def verify_objects(
     points: np.ndarray,
     surface: WorkSurface,
     color: np.ndarray,
+    table: TabletopConfig = TabletopConfig(),
     config: VerifyConfig = VerifyConfig(),
 ) -> list[np.ndarray]:
     """Masks (H, W) bool of the regions of ``labels`` (1..n) that are objects, in label
-    order. ``points``: (H, W, 3) organised, NaN where depth is missing."""
+    order. ``points``: (H, W, 3) organised, NaN where depth is missing. A low object must
+    differ in colour from the table around it: a low patch that looks like the table is its
+    depth noise (dark or shiny spots)."""
     n = int(labels.max())
     boxes = ndimage.find_objects(labels)
     standing = np.zeros(n + 1, dtype=bool)
@@ -63,31 +61,29 @@ def verify_objects(
         m = labels[box] == k
         hk = surface.height[box][m]
         ok = np.isfinite(hk)
-        if ok.sum() < config.min_base_pixels:
+        if ok.sum() < table.min_base_points:
             continue
         pk = points[box][m][ok]
         zmed = float(np.median(pk[:, 2]))
-        min_top = max(config.min_top_height_m, 4.0 * config.noise_per_m2 * zmed * zmed)
+        min_top = max(table.min_top_height_m, 4.0 * table.noise_per_m2 * zmed * zmed)
         top = float(np.percentile(hk[ok], 95))
         if top < min_top:
             continue
         if _extent_along_table(pk, surface.plane.normal) > config.max_extent_m:
             continue
-        if top < config.low_object_m:
+        if top < table.low_object_m:
             mask = np.zeros(labels.shape, dtype=bool)
             mask[box] = m
-            if _contrast(color, mask) < config.min_contrast:
+            if colour_contrast(color, mask) < table.min_contrast:
                 continue
         plausible[k] = True
-        base = (hk < config.max_base_height_m) & surface.over_table[box][m]
-        standing[k] = int(base.sum()) >= config.min_base_pixels
+        base = (hk < table.max_base_height_m) & surface.over_table[box][m]
+        standing[k] = int(base.sum()) >= table.min_base_points
     # resting on a standing object, or on one that rests in turn: one pass per level of stacking
     supported = standing.copy()
     for _ in range(3):
         for k in map(int, np.flatnonzero(plausible & ~supported)):
-            supported[k] = _rests_on_neighbour(
-                int(k), labels, boxes, points, surface, supported, config
-            )
+            supported[k] = _rests_on_neighbour(k, labels, boxes, points, surface, supported, config)
     return [labels == k for k in range(1, n + 1) if supported[k] and plausible[k]]
 
 
