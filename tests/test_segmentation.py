@@ -41,7 +41,7 @@ def test_a_slanted_plane_has_no_bend_and_no_step() -> None:
     n = np.array([0.0, -0.7, -0.7])
     depth = plane_depth(n / np.linalg.norm(n), 0.6)
     pts = organised_points(depth, CAM)
-    assert concave_bend(pts, 4).max() < 0.5  # degrees; a plane is flat whatever its slant
+    assert concave_bend(pts, 4, CAM.fx).max() < 0.5  # degrees; a plane is flat whatever its slant
     assert not depth_steps(pts, 0.03, 0.01).any()
 
 
@@ -51,8 +51,8 @@ def test_a_concave_fold_is_a_crease_and_a_convex_one_is_not() -> None:
     fold = np.array([0.0, 0.0, 0.8])
     a, b = np.array([1.0, 0.0, -1.0]) / np.sqrt(2), np.array([-1.0, 0.0, -1.0]) / np.sqrt(2)
     da, db = plane_depth(a, -a @ fold), plane_depth(b, -b @ fold)
-    bend_v = concave_bend(organised_points(np.minimum(da, db), CAM), 4)
-    bend_r = concave_bend(organised_points(np.maximum(da, db), CAM), 4)
+    bend_v = concave_bend(organised_points(np.minimum(da, db), CAM), 4, CAM.fx)
+    bend_r = concave_bend(organised_points(np.maximum(da, db), CAM), 4, CAM.fx)
     mid = int(CAM.cx)
     assert bend_v[50, mid - 1 : mid + 2].max() > 80  # measured 90°
     assert bend_r.max() < 0.5  # convex: no boundary (measured 0)
@@ -107,23 +107,58 @@ def _two_regions(part_color: tuple[int, int, int], part_low: bool):
     height[30:35, 5:40] = 0.005  # the body stands on the table
     if part_low:
         height[22:25, 40:50] = 0.005
-    return labels, color, height, np.ones((40, 60), dtype=bool)
+    # positions along the table: one millimetre a pixel, so the part lies beside the body
+    ys, xs = np.mgrid[0:40, 0:60]
+    planar = np.stack([xs, ys], -1) * 0.001
+    return labels, color, height, np.ones((40, 60), dtype=bool), planar
 
 
 def test_a_part_the_colour_of_its_body_that_does_not_stand_joins_it() -> None:
-    labels, color, height, over = _two_regions((190, 38, 42), part_low=False)
-    merged = merge_parts(labels, color, height, over, MergeConfig(min_object_px=20))
+    labels, color, height, over, planar = _two_regions((190, 38, 42), part_low=False)
+    merged = merge_parts(labels, color, height, over, planar, MergeConfig(min_object_px=20))
     assert merged.max() == 1
 
 
 def test_an_object_of_another_colour_resting_against_it_stays_apart() -> None:
-    labels, color, height, over = _two_regions((40, 40, 200), part_low=False)
-    assert merge_parts(labels, color, height, over, MergeConfig(min_object_px=20)).max() == 2
+    labels, color, height, over, planar = _two_regions((40, 40, 200), part_low=False)
+    assert (
+        merge_parts(labels, color, height, over, planar, MergeConfig(min_object_px=20)).max() == 2
+    )
 
 
 def test_a_tiny_piece_joins_its_neighbour_whatever_its_colour() -> None:
-    labels, color, height, over = _two_regions((40, 40, 200), part_low=True)
-    assert merge_parts(labels, color, height, over, MergeConfig(min_object_px=200)).max() == 1
+    labels, color, height, over, planar = _two_regions((40, 40, 200), part_low=True)
+    assert (
+        merge_parts(labels, color, height, over, planar, MergeConfig(min_object_px=200)).max() == 1
+    )
+
+
+def _inside_and_outside(part_height: float, part_top: float):
+    """A cup's outside (region 1) and a region (2) seen above it in the image that lies, on
+    the table, within the outside's footprint, from ``part_height`` up to ``part_top``; a
+    shade of the outside's colour that the colour rule alone would not join."""
+    labels = np.zeros((40, 40), dtype=np.int32)
+    labels[15:38, 5:35] = 1
+    labels[5:15, 10:30] = 2
+    color = np.zeros((40, 40, 3), dtype=np.uint8)
+    color[labels == 1] = (180, 60, 60)
+    color[labels == 2] = (150, 70, 60)  # shaded, slightly off: chromaticity 0.07 away
+    height = np.zeros((40, 40))
+    height[15:38, 5:35] = np.linspace(0.005, 0.08, 23)[:, None]
+    height[5:15, 10:30] = np.linspace(part_height, part_top, 10)[:, None]
+    ys, xs = np.mgrid[0:40, 0:40]
+    planar = np.stack([xs, 40 - np.abs(ys - 20)], -1) * 0.002  # region 2 folds back over 1
+    return labels, color, height, np.ones((40, 40), dtype=bool), planar
+
+
+def test_an_inside_within_the_footprint_joins_an_object_on_top_or_rising_out_does_not() -> None:
+    config = MergeConfig(min_object_px=20)
+    inside = _inside_and_outside(0.01, 0.07)  # down to the cup's floor, below its rim
+    assert merge_parts(*inside, config).max() == 1
+    on_top = _inside_and_outside(0.085, 0.12)  # above the whole's top: standing on it
+    assert merge_parts(*on_top, config).max() == 2
+    rising = _inside_and_outside(0.01, 0.12)  # from its floor to well above its rim
+    assert merge_parts(*rising, config).max() == 2
 
 
 def test_adjacency_counts_the_shared_border() -> None:
@@ -176,8 +211,8 @@ def test_rendered_clutter_beats_the_tabletop_segmenter() -> None:
             out.append(score_segmentation(label_image(fn(scene.frame).masks, truth.shape), truth))
     f_new = np.mean([s.f_measure for s in fs_new])
     f_old = np.mean([s.f_measure for s in fs_old])
-    assert f_new > 0.82, f_new  # measured 0.92 on these seeds
-    assert f_new > f_old + 0.2, (f_new, f_old)  # tabletop merges touching objects
+    assert f_new > 0.9, f_new  # measured 0.967 on these seeds
+    assert f_new > f_old + 0.15, (f_new, f_old)  # the tabletop segmenter's: 0.715
 
 
 def test_a_wall_or_a_few_readings_give_no_objects() -> None:
@@ -220,3 +255,19 @@ def test_osd_learn_scenes(shared_data: Path) -> None:
         masks = segment_clutter(RGBDFrame.load(lp.parent)).masks
         fs.append(score_segmentation(label_image(masks, truth.shape), truth).f_measure)
     assert np.mean(fs) > 0.8, np.mean(fs)  # measured 0.88 on these 9 (all 45: 0.875)
+
+
+def test_the_setting_picks_the_segmenter_and_a_wrong_one_is_named() -> None:
+    from warpgrasp.pipelines.factory import build_pipeline
+    from warpgrasp.settings import Settings, SettingsError
+
+    settings = Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "clutter"})
+    pipeline = build_pipeline(settings, {})
+    assert pipeline.perception.default_segmenter == "clutter"
+    assert build_pipeline(Settings.from_env({}), {}).perception.default_segmenter == "tabletop"
+    scene = clutter_scene(["box", "can", "mug", "bottle"], seed=3)
+    found = len(pipeline.perception(scene.frame).objects)
+    baseline = len(build_pipeline(Settings.from_env({}), {}).perception(scene.frame).objects)
+    assert found > baseline  # measured: 3 of the 4 objects against 2
+    with pytest.raises(SettingsError, match="GEOMETRIC_SEGMENTER"):
+        Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "watershed"})

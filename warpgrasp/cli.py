@@ -217,7 +217,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .frames import FrameError, RGBDFrame
     from .models.zoo import available, load_model
     from .pipelines.demonstrations import record_demonstration
-    from .pipelines.predict import Pipeline
 
     try:
         frame = RGBDFrame.load(args.frame_dir)
@@ -234,7 +233,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise CLIError("--pixel takes x,y")
     if any(d.name == args.name for d in store.list()):
         raise CLIError(f"a demonstration {args.name!r} exists in {store.folder}; remove it first")
-    pipeline = Pipeline({n: load_model(n) for n in available()})
+    from .pipelines.factory import build_pipeline
+    from .settings import Settings, SettingsError
+
+    try:  # the pipeline /predict and POST /v1/demonstrations run, from the same settings
+        settings = Settings.from_env()
+        pipeline = build_pipeline(
+            settings, {n: load_model(n) for n in available()}, settings.resolved_device()
+        )
+    except SettingsError as exc:
+        raise CLIError(str(exc)) from None
     try:
         demo = record_demonstration(
             pipeline,

@@ -34,6 +34,10 @@ def build_pipeline(
 
     return Pipeline(
         shape_models,
-        Perception(detector=detector, segmenter=segmenter),
+        Perception(
+            detector=detector,
+            segmenter=segmenter,
+            default_segmenter=settings.geometric_segmenter,
+        ),
         gripper=load_gripper(settings.gripper),
     )

@@ -211,7 +211,7 @@ def colour_contrast(color: np.ndarray, mask: np.ndarray, ring_px: int = 6) -> fl
     return float(np.linalg.norm(np.median(c[crop], axis=0) - np.median(c[ring], axis=0)))
 
 
-def _base_out_of_view(
+def base_out_of_view(
     points: np.ndarray, heights: np.ndarray, plane: SupportPlane, frame: RGBDFrame
 ) -> bool:
     """Is an object's base hidden because it lies outside the image (an object cut by the
@@ -299,7 +299,7 @@ def _standing_objects(
         base = hk < config.max_base_height_m
         if np.count_nonzero(
             base & on_table[members]
-        ) < config.min_base_points and not _base_out_of_view(pts[cand[members]], hk, plane, frame):
+        ) < config.min_base_points and not base_out_of_view(pts[cand[members]], hk, plane, frame):
             continue  # floating above the table, or standing beside it (but within reach)
         flat_pix = pix[cand[members]]
         for mask in _masks_from_pixels(flat_pix, h, w, config.split_min_fraction):

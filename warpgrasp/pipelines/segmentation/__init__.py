@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...frames import RGBDFrame
-from ..tabletop import SupportPlane, TabletopConfig, flat_objects
+from ..tabletop import SupportPlane, TabletopConfig, flat_objects, plane_basis
 from .boundaries import concave_bend, depth_steps
-from .merging import MergeConfig, merge_parts
+from .merging import MergeConfig, merge_parts, relabel_like
 from .proposals import fill_enclosed, grow_regions, seed_regions
 from .support import find_work_surface
 from .surface import organised_points, pixel_baseline, smooth_depth
@@ -76,15 +76,30 @@ def segment_clutter(
         smooth = organised_points(depth, frame.camera, offset=(box[0].start, box[1].start))
         step = pixel_baseline(smooth[..., 2][area[box]], frame.camera, config.crease_baseline_m)
         cuts[box] = depth_steps(smooth, config.step_relative, config.step_min_m)
-        cuts[box] |= concave_bend(smooth, step) > config.crease_deg
+        cuts[box] |= concave_bend(smooth, step, frame.camera.fx) > config.crease_deg
     min_px = round(config.merge.min_object_px * px * px)
     labels = seed_regions(area, cuts, min_px // 3, max(1, round(config.seed_erode_px * px)))
     missing = frame.depth == 0
-    # a crease band is as wide as the baseline it was measured over: grow across all of it
-    labels = grow_regions(labels, area | missing, max(config.grow_px * px, float(step)))
+    reach = max(config.grow_px * px, float(step))  # a crease band is as wide as its baseline
+    labels = grow_regions(labels, area | missing, reach)
     labels = fill_enclosed(labels)
-    labels = merge_parts(labels, frame.color, height, surface.over_table, config.merge, min_px)
-    masks = verify_objects(labels, raw, surface, frame.color, config.table, config.verify)
+    # which regions join is judged where every pixel above the table belongs to its nearest
+    # region (two regions with only unclaimed object pixels between them touch); the masks
+    # keep the extent grown above
+    touching = grow_regions(labels, area, np.inf)
+    planar = raw @ plane_basis(surface.plane.normal).T  # (H, W, 2) along the table
+    joined = merge_parts(
+        touching,
+        frame.color,
+        height,
+        surface.over_table,
+        planar,
+        config.merge,
+        min_px,
+        core=labels > 0,
+    )
+    labels = relabel_like(labels, joined)
+    masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)
     # objects lying flat, found by colour as the tabletop segmenter finds them
     valid = np.flatnonzero(np.isfinite(height.ravel()))
     flat = flat_objects(

@@ -17,10 +17,22 @@ from scipy import ndimage
 class MergeConfig:
     min_object_px: int = 150  # a region smaller than this is a piece of its neighbour (640x480)
     max_colour_distance: float = 0.05  # chromaticity (r, g of r+g+b) distance of one object
-    # a part that stands on the table too (a mug's inside reaches down to its floor) joins
-    # only at a colour this close
-    same_colour_distance: float = 0.035
+    # and the change across the border: measured on adjacent regions of OSD learn and our
+    # synthetic clutter, one object's parts change by at most 0.02 (90th percentile), two
+    # objects' by 0.01-0.015 and more (10th percentile); the overall colour rules out most of
+    # the overlap
+    max_border_change: float = 0.02
+    standing_factor: float = 0.7  # both limits for a part that stands on the table too
     min_border_fraction: float = 0.1  # of the part's outline shared with what it joins
+    band_px: int = 5  # colour is compared this far either side of a shared border
+    # a part within its whole's footprint on the table (this share of its points, the
+    # footprint grown by the margin) and its height range (its low tenth below the whole's
+    # upper quarter, its top at most rise_m over the whole's), of a colour not far from it,
+    # joins as well: a cup's inside, a mug's rim, the lower half of a brick cut by a crease
+    footprint_share: float = 0.8
+    footprint_margin_m: float = 0.005
+    within_colour_distance: float = 0.1
+    rise_m: float = 0.01
     base_height_m: float = 0.02  # a region with pixels this low over the table stands there
     min_base_px: int = 10
 
@@ -43,11 +55,11 @@ def adjacency(labels: np.ndarray) -> dict[tuple[int, int], int]:
 
 
 def chromaticity(color: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Median (r, g) chromaticity (2,) of the masked pixels: colour without brightness, so a
-    shaded inside matches its lit outside."""
-    c = color[mask].astype(np.float64)
-    s = np.maximum(c.sum(1, keepdims=True), 1.0)
-    return np.median(c[:, :2] / s, axis=0)
+    """(r, g) chromaticity (2,) of the masked pixels' summed colour: colour without
+    brightness, so a shaded inside matches its lit outside; summed, so dark pixels (whose
+    ratios are noise) weigh little."""
+    total = color[mask].astype(np.float64).sum(0)
+    return total[:2] / max(float(total.sum()), 1.0)
 
 
 def outline_length(mask: np.ndarray) -> int:
@@ -56,16 +68,92 @@ def outline_length(mask: np.ndarray) -> int:
     return int((m[:, 1:] != m[:, :-1]).sum() + (m[1:, :] != m[:-1, :]).sum())
 
 
+def same_colour(
+    labels: np.ndarray,
+    color: np.ndarray,
+    part: int,
+    whole: int,
+    chroma: dict[int, np.ndarray],
+    stands: bool,
+    config: MergeConfig,
+) -> bool:
+    """Is ``part`` the colour of ``whole``, over all of it and across their border? Across a
+    cut inside one object the colour carries on; across two objects' border it changes, even
+    where each object is many colours over its whole (a printed box). A part that stands on
+    the table by itself must match more closely (two objects side by side both stand; a mug's
+    inside, which reaches down to its floor, does too). ``chroma``: each region's overall
+    :func:`chromaticity`."""
+    k = config.standing_factor if stands else 1.0
+    if np.linalg.norm(chroma[part] - chroma[whole]) > k * config.max_colour_distance:
+        return False
+    # the bands, in the box around the part grown by the band (all a band can reach)
+    ys, xs = np.nonzero(labels == part)
+    pad = config.band_px + 1
+    box = (
+        slice(max(0, ys.min() - pad), ys.max() + 1 + pad),
+        slice(max(0, xs.min() - pad), xs.max() + 1 + pad),
+    )
+    lp, lw, c = labels[box] == part, labels[box] == whole, color[box]
+    near_whole = ndimage.binary_dilation(lw, iterations=config.band_px) & lp
+    near_part = ndimage.binary_dilation(lp, iterations=config.band_px) & lw
+    change = np.linalg.norm(chromaticity(c, near_whole) - chromaticity(c, near_part))
+    return bool(change <= k * config.max_border_change)
+
+
+def within_footprint(part_xy: np.ndarray, whole_xy: np.ndarray, margin: float) -> float:
+    """The share of ``part_xy`` (P, 2, on the table) inside the convex hull of ``whole_xy``
+    (W, 2) grown by about ``margin`` (its vertices pushed out from its centre)."""
+    from scipy.spatial import ConvexHull, Delaunay, QhullError
+
+    try:
+        verts = whole_xy[ConvexHull(whole_xy).vertices]
+    except (QhullError, ValueError):
+        return 0.0
+    centre = verts.mean(0)
+    radius = np.linalg.norm(verts - centre, axis=1, keepdims=True)
+    grown = centre + (verts - centre) * (1.0 + margin / np.maximum(radius, 1e-6))
+    return float((Delaunay(grown).find_simplex(part_xy) >= 0).mean())
+
+
+def _lies_within(
+    part: int,
+    whole: int,
+    planar: dict[int, np.ndarray],
+    heights: dict[int, np.ndarray],
+    chroma: dict[int, np.ndarray],
+    config: MergeConfig,
+) -> bool:
+    """Is ``part`` a piece of ``whole`` by the geometry (see MergeConfig.footprint_share)?"""
+    if len(planar[part]) < 3 or len(planar[whole]) < 3:
+        return False
+    if np.linalg.norm(chroma[part] - chroma[whole]) > config.within_colour_distance:
+        return False
+    lo_p, hi_p = np.percentile(heights[part], [10, 90])
+    lo_w, hi_w = np.percentile(heights[whole], [75, 95])
+    if lo_p >= lo_w:
+        return False  # it stands on top of the whole: another object (a can on a tin)
+    if hi_p > hi_w + config.rise_m:
+        return False  # it rises out of the whole: another object (a shaker in a bowl)
+    inside = within_footprint(planar[part], planar[whole], config.footprint_margin_m)
+    return inside >= config.footprint_share
+
+
 def merge_parts(
     labels: np.ndarray,
     color: np.ndarray,
     height: np.ndarray,
     over_table: np.ndarray,
+    planar: np.ndarray,
     config: MergeConfig = MergeConfig(),
     min_object_px: int | None = None,
+    core: np.ndarray | None = None,
 ) -> np.ndarray:
     """Labels (H, W) with parts joined to their object, renumbered 1..n (largest first).
-    ``height`` (H, W) above the table (NaN unknown), ``over_table`` (H, W) bool."""
+    ``height`` (H, W) above the table (NaN unknown), ``over_table`` (H, W) bool, ``planar``
+    (H, W, 2) each pixel's position along the table (NaN unknown). ``core`` (H, W) bool: the
+    pixels whose geometry speaks for their region (default all); regions grown to touch their
+    neighbours would otherwise bring their neighbours' footprint with them."""
+    core = np.ones(labels.shape, dtype=bool) if core is None else core
     labels = labels.copy()
     small = config.min_object_px if min_object_px is None else min_object_px
     with np.errstate(invalid="ignore"):
@@ -80,20 +168,24 @@ def merge_parts(
         stands = np.bincount(labels.ravel(), weights=low.ravel(), minlength=len(areas))
         boxes = ndimage.find_objects(labels)
         involved = {k for pair in adj for k in pair}
-        chroma = {k: chromaticity(color[boxes[k - 1]], labels[boxes[k - 1]] == k) for k in involved}
         outline = {k: outline_length(labels[boxes[k - 1]] == k) for k in involved}
+        chroma = {k: chromaticity(color[boxes[k - 1]], labels[boxes[k - 1]] == k) for k in involved}
+        xy, hs = {}, {}
+        for k in involved:
+            m = (labels[boxes[k - 1]] == k) & core[boxes[k - 1]]
+            hk, pk = height[boxes[k - 1]][m], planar[boxes[k - 1]][m]
+            ok = np.isfinite(hk)
+            hs[k], xy[k] = hk[ok][::4], pk[ok][::4]  # every fourth pixel is plenty
         candidates: list[tuple[float, int, int]] = []  # (priority, part, whole)
         for (a, b), border in adj.items():
             part, whole = (a, b) if areas[a] <= areas[b] else (b, a)
             if areas[part] < small:
                 prio = 2.0 + border / 1e6  # a piece: to its longest-bordering neighbour
             elif border >= config.min_border_fraction * outline[part] and (
-                np.linalg.norm(chroma[part] - chroma[whole])
-                <= (
-                    config.max_colour_distance
-                    if stands[part] < config.min_base_px
-                    else config.same_colour_distance
+                same_colour(
+                    labels, color, part, whole, chroma, stands[part] >= config.min_base_px, config
                 )
+                or _lies_within(part, whole, xy, hs, chroma, config)
             ):
                 prio = 1.0 + border / 1e6
             else:
@@ -121,3 +213,13 @@ def renumber(labels: np.ndarray) -> np.ndarray:
     relabel = np.zeros(len(ids), dtype=np.int32)
     relabel[order] = np.arange(1, len(order) + 1)
     return relabel[inverse].reshape(labels.shape)
+
+
+def relabel_like(labels: np.ndarray, joined: np.ndarray) -> np.ndarray:
+    """``labels`` (H, W) renamed as ``joined`` names them: ``joined`` is a merge of a
+    superset of each region of ``labels`` (grown further), so each region takes the label
+    ``joined`` has on its pixels. Regions ``joined`` dropped become 0."""
+    mapping = np.zeros(int(labels.max()) + 1, dtype=np.int32)
+    on = labels > 0
+    mapping[labels[on]] = joined[on]
+    return renumber(mapping[labels])

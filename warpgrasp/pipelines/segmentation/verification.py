@@ -12,7 +12,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ..tabletop import TabletopConfig, colour_contrast
+from ...frames import RGBDFrame
+from ..tabletop import TabletopConfig, base_out_of_view, colour_contrast
 from .support import WorkSurface
 
 
@@ -40,16 +41,20 @@ def _extent_along_table(points: np.ndarray, normal: np.ndarray) -> float:
 
 def verify_objects(
     labels: np.ndarray,
+    area: np.ndarray,
     points: np.ndarray,
     surface: WorkSurface,
-    color: np.ndarray,
+    frame: RGBDFrame,
     table: TabletopConfig = TabletopConfig(),
     config: VerifyConfig = VerifyConfig(),
 ) -> list[np.ndarray]:
     """Masks (H, W) bool of the regions of ``labels`` (1..n) that are objects, in label
-    order. ``points``: (H, W, 3) organised, NaN where depth is missing. A low object must
-    differ in colour from the table around it: a low patch that looks like the table is its
-    depth noise (dark or shiny spots)."""
+        order. ``area`` (H, W) bool: the pixels standing above the table's noise; a region is
+    judged by its own such pixels, not by those it took in (a bowl's floor, missing depth at its
+    edges), or a box floating over the table would stand on the table pixels grown into its mask.
+    ``points``: (H, W, 3) organised, NaN where depth is missing. A low object must
+        differ in colour from the table around it: a low patch that looks like the table is its
+        depth noise (dark or shiny spots)."""
     n = int(labels.max())
     boxes = ndimage.find_objects(labels)
     standing = np.zeros(n + 1, dtype=bool)
@@ -58,7 +63,7 @@ def verify_objects(
         box = boxes[k - 1]
         if box is None:
             continue
-        m = labels[box] == k
+        m = (labels[box] == k) & area[box]
         hk = surface.height[box][m]
         ok = np.isfinite(hk)
         if ok.sum() < table.min_base_points:
@@ -73,43 +78,50 @@ def verify_objects(
             continue
         if top < table.low_object_m:
             mask = np.zeros(labels.shape, dtype=bool)
-            mask[box] = m
-            if colour_contrast(color, mask) < table.min_contrast:
+            mask[box] = labels[box] == k
+            if colour_contrast(frame.color, mask) < table.min_contrast:
                 continue
         plausible[k] = True
         base = (hk < table.max_base_height_m) & surface.over_table[box][m]
-        standing[k] = int(base.sum()) >= table.min_base_points
+        # or its base is below the image's edge (the table under it is out of view), which a
+        # floating object's is not
+        standing[k] = int(base.sum()) >= table.min_base_points or base_out_of_view(
+            pk, hk[ok], surface.plane, frame
+        )
     # resting on a standing object, or on one that rests in turn: one pass per level of stacking
     supported = standing.copy()
     for _ in range(3):
         for k in map(int, np.flatnonzero(plausible & ~supported)):
-            supported[k] = _rests_on_neighbour(k, labels, boxes, points, surface, supported, config)
+            supported[k] = _rests_on_neighbour(
+                k, labels, area, boxes, points, surface, supported, config
+            )
     return [labels == k for k in range(1, n + 1) if supported[k] and plausible[k]]
 
 
 def _rests_on_neighbour(
     k: int,
     labels: np.ndarray,
+    area: np.ndarray,
     boxes: list,
     points: np.ndarray,
     surface: WorkSurface,
     supported: np.ndarray,
     config: VerifyConfig,
 ) -> bool:
-    """Do the lowest tenth of region k's points lie within ``rest_gap_m`` of a supported
-    neighbour's points (median nearest distance)?"""
+    """Do the lowest tenth of region k's own points (of ``area``) lie within ``rest_gap_m`` of
+    a supported neighbour's points (median nearest distance)?"""
     box = _grown(boxes[k - 1], 8, labels.shape)
     lab = labels[box]
     m = lab == k
-    hk = surface.height[box][m]
+    hk = surface.height[box][m & area[box]]
     ok = np.isfinite(hk)
-    low = points[box][m][ok & (hk <= np.percentile(hk[ok], 10))]
+    low = points[box][m & area[box]][ok & (hk <= np.percentile(hk[ok], 10))]
     ring = ndimage.binary_dilation(m, iterations=6) & ~m
     for j in np.unique(lab[ring]):
         if j == 0 or j == k or not supported[j]:
             continue
         jbox = boxes[j - 1]
-        other = points[jbox][labels[jbox] == j]
+        other = points[jbox][(labels[jbox] == j) & area[jbox]]
         other = other[np.isfinite(other[:, 2])]
         if len(other) == 0:
             continue
