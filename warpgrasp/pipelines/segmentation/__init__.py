@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...frames import RGBDFrame
-from ..tabletop import SupportPlane, TabletopConfig, flat_objects, plane_basis
+from ..tabletop import SupportPlane, TabletopConfig, flat_objects
 from .boundaries import concave_bend, depth_steps
 from .merging import MergeConfig, merge_parts, relabel_like
 from .proposals import fill_enclosed, grow_regions, seed_regions
@@ -87,13 +87,12 @@ def segment_clutter(
     # region (two regions with only unclaimed object pixels between them touch); the masks
     # keep the extent grown above
     touching = grow_regions(labels, area, np.inf)
-    planar = raw @ plane_basis(surface.plane.normal).T  # (H, W, 2) along the table
     joined = merge_parts(
         touching,
         frame.color,
         height,
         surface.over_table,
-        planar,
+        surface.planar,
         config.merge,
         min_px,
         core=labels > 0,

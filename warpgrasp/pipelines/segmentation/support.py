@@ -22,7 +22,7 @@ from ..tabletop import (
 class WorkSurface:
     plane: SupportPlane
     height: np.ndarray  # (H, W) metres above the plane, NaN where depth is missing
-    table: np.ndarray  # (H, W) bool: on the plane, within its noise
+    planar: np.ndarray  # (H, W, 2) metres along the table, NaN where depth is missing
     over_table: np.ndarray  # (H, W) bool: above the plane and over the table's extent
     near_table: np.ndarray  # (H, W) bool: over the table or within an object's reach of it
     noise_floor: np.ndarray  # (H, W) metres: heights below this are the table's noise
@@ -51,12 +51,12 @@ def find_work_surface(points: np.ndarray, config: TabletopConfig) -> WorkSurface
     near = np.zeros(h * w, dtype=bool)
     near[valid] = over_grid(grid, lo, planar, config.table_cell_m, config.object_reach_m)
     noise = height_noise_floor(np.nan_to_num(flat[:, 2]), config)
-    table = np.zeros(h * w, dtype=bool)
-    table[valid] = is_table
+    along = np.full((h * w, 2), np.nan)
+    along[valid] = planar
     return WorkSurface(
         plane,
         height.reshape(h, w),
-        table.reshape(h, w),
+        along.reshape(h, w, 2),
         over.reshape(h, w),
         near.reshape(h, w),
         noise.reshape(h, w),
