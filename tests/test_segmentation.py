@@ -161,6 +161,19 @@ def test_an_inside_within_the_footprint_joins_an_object_on_top_or_rising_out_doe
     assert merge_parts(*rising, config).max() == 2
 
 
+def test_a_handle_joins_its_body_though_the_table_shows_through_its_loop() -> None:
+    labels, color, height, over, planar = _two_regions((200, 40, 40), part_low=False)
+    labels[13:22, 42:48] = 0  # the handle's loop: the table seen through it
+    color[13:22, 42:48] = (90, 90, 90)
+    own = labels > 0  # the region's own pixels, before the loop is filled in
+    labels = fill_enclosed(labels)
+    assert (labels[13:22, 42:48] == 2).all()  # the loop now belongs to the handle's mask
+    config = MergeConfig(min_object_px=20)
+    assert merge_parts(labels, color, height, over, planar, config, core=own).max() == 1
+    # judged on every pixel, the table's grey in the loop makes the handle another colour
+    assert merge_parts(labels, color, height, over, planar, config).max() == 2
+
+
 def test_adjacency_counts_the_shared_border() -> None:
     labels = np.zeros((10, 10), dtype=np.int32)
     labels[:, :5], labels[:, 5:] = 1, 2

@@ -82,6 +82,7 @@ def segment_clutter(
     missing = frame.depth == 0
     reach = max(config.grow_px * px, float(step))  # a crease band is as wide as its baseline
     labels = grow_regions(labels, area | missing, reach)
+    grown = labels > 0  # what regions hold before enclosed pixels (a floor, a handle's loop) join
     labels = fill_enclosed(labels)
     # which regions join is judged where every pixel above the table belongs to its nearest
     # region (two regions with only unclaimed object pixels between them touch); the masks
@@ -95,7 +96,7 @@ def segment_clutter(
         surface.planar,
         config.merge,
         min_px,
-        core=labels > 0,
+        core=grown,
     )
     labels = relabel_like(labels, joined)
     masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)

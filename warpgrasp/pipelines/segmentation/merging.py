@@ -24,6 +24,10 @@ class MergeConfig:
     max_border_change: float = 0.02
     standing_factor: float = 0.7  # both limits for a part that stands on the table too
     min_border_fraction: float = 0.1  # of the part's outline shared with what it joins
+    # a small part (at most this share of the whole) may share less: a mug's handle meets its
+    # body at two short junctions
+    part_fraction: float = 0.25
+    part_border_fraction: float = 0.03
     band_px: int = 5  # colour is compared this far either side of a shared border
     # a part within its whole's footprint on the table (this share of its points, the
     # footprint grown by the margin) and its height range (its low tenth below the whole's
@@ -76,13 +80,14 @@ def same_colour(
     chroma: dict[int, np.ndarray],
     stands: bool,
     config: MergeConfig,
+    core: np.ndarray,
 ) -> bool:
     """Is ``part`` the colour of ``whole``, over all of it and across their border? Across a
     cut inside one object the colour carries on; across two objects' border it changes, even
     where each object is many colours over its whole (a printed box). A part that stands on
     the table by itself must match more closely (two objects side by side both stand; a mug's
     inside, which reaches down to its floor, does too). ``chroma``: each region's overall
-    :func:`chromaticity`."""
+    :func:`chromaticity`; ``core``: the pixels whose colour speaks for their region."""
     k = config.standing_factor if stands else 1.0
     if np.linalg.norm(chroma[part] - chroma[whole]) > k * config.max_colour_distance:
         return False
@@ -94,8 +99,9 @@ def same_colour(
         slice(max(0, xs.min() - pad), xs.max() + 1 + pad),
     )
     lp, lw, c = labels[box] == part, labels[box] == whole, color[box]
-    near_whole = ndimage.binary_dilation(lw, iterations=config.band_px) & lp
-    near_part = ndimage.binary_dilation(lp, iterations=config.band_px) & lw
+    own = core[box]
+    near_whole = ndimage.binary_dilation(lw, iterations=config.band_px) & lp & own
+    near_part = ndimage.binary_dilation(lp, iterations=config.band_px) & lw & own
     change = np.linalg.norm(chromaticity(c, near_whole) - chromaticity(c, near_part))
     return bool(change <= k * config.max_border_change)
 
@@ -151,8 +157,9 @@ def merge_parts(
     """Labels (H, W) with parts joined to their object, renumbered 1..n (largest first).
     ``height`` (H, W) above the table (NaN unknown), ``over_table`` (H, W) bool, ``planar``
     (H, W, 2) each pixel's position along the table (NaN unknown). ``core`` (H, W) bool: the
-    pixels whose geometry speaks for their region (default all); regions grown to touch their
-    neighbours would otherwise bring their neighbours' footprint with them."""
+    pixels whose geometry and colour speak for their region (default all): regions grown to
+    touch their neighbours would otherwise bring their neighbours' footprint with them, and
+    the table seen through a handle's loop its colour."""
     core = np.ones(labels.shape, dtype=bool) if core is None else core
     labels = labels.copy()
     small = config.min_object_px if min_object_px is None else min_object_px
@@ -169,7 +176,10 @@ def merge_parts(
         boxes = ndimage.find_objects(labels)
         involved = {k for pair in adj for k in pair}
         outline = {k: outline_length(labels[boxes[k - 1]] == k) for k in involved}
-        chroma = {k: chromaticity(color[boxes[k - 1]], labels[boxes[k - 1]] == k) for k in involved}
+        chroma = {
+            k: chromaticity(color[boxes[k - 1]], (labels[boxes[k - 1]] == k) & core[boxes[k - 1]])
+            for k in involved
+        }
         xy, hs = {}, {}
         for k in involved:
             m = (labels[boxes[k - 1]] == k) & core[boxes[k - 1]]
@@ -181,9 +191,20 @@ def merge_parts(
             part, whole = (a, b) if areas[a] <= areas[b] else (b, a)
             if areas[part] < small:
                 prio = 2.0 + border / 1e6  # a piece: to its longest-bordering neighbour
-            elif border >= config.min_border_fraction * outline[part] and (
+            elif border >= outline[part] * (
+                config.part_border_fraction
+                if areas[part] <= config.part_fraction * areas[whole]
+                else config.min_border_fraction
+            ) and (
                 same_colour(
-                    labels, color, part, whole, chroma, stands[part] >= config.min_base_px, config
+                    labels,
+                    color,
+                    part,
+                    whole,
+                    chroma,
+                    stands[part] >= config.min_base_px,
+                    config,
+                    core,
                 )
                 or _lies_within(part, whole, xy, hs, chroma, config)
             ):
