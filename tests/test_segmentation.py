@@ -225,7 +225,7 @@ def test_rendered_clutter_beats_the_tabletop_segmenter() -> None:
     f_new = np.mean([s.f_measure for s in fs_new])
     f_old = np.mean([s.f_measure for s in fs_old])
     assert f_new > 0.9, f_new  # measured 0.967 on these seeds
-    assert f_new > f_old + 0.15, (f_new, f_old)  # the tabletop segmenter's: 0.715
+    assert f_new > f_old + 0.15, (f_new, f_old)  # the tabletop segmenter's: 0.684
 
 
 def test_a_wall_or_a_few_readings_give_no_objects() -> None:
@@ -284,3 +284,19 @@ def test_the_setting_picks_the_segmenter_and_a_wrong_one_is_named() -> None:
     assert found > baseline  # measured: 3 of the 4 objects against 2
     with pytest.raises(SettingsError, match="GEOMETRIC_SEGMENTER"):
         Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "watershed"})
+
+
+def test_ray_casting_renders_what_splatting_does() -> None:
+    from warpgrasp.synthetic import D435_640, look_at, place_objects, render
+
+    objects = place_objects(["mug", "box", "bottle", "bowl", "cup"], np.random.default_rng(0))
+    pose = look_at(np.array([0.5, 0.2, 0.6]), np.array([0.0, 0.0, 0.03]))
+    splat = render(objects, D435_640, pose, np.random.default_rng(1), noise=False)
+    cast = render(objects, D435_640, pose, np.random.default_rng(1), noise=False, method="raycast")
+    seen = (splat.masks >= 0) | (cast.masks >= 0)
+    assert (splat.masks == cast.masks)[seen].mean() > 0.96  # measured 0.983 (edges differ)
+    both = (splat.masks >= 0) & (cast.masks >= 0)
+    dz = np.abs(splat.frame.depth_m - cast.frame.depth_m)[both]
+    assert np.median(dz) <= 0.002  # measured 1 mm, the depth unit
+    with pytest.raises(ValueError, match="method"):
+        render(objects, D435_640, pose, np.random.default_rng(1), method="pathtrace")

@@ -51,6 +51,8 @@ def look_at(
     return pose
 
 
+LIGHT = np.array([0.3, -0.4, 0.87])  # the shading's light direction (world frame)
+
 OTHER_SHAPES = ("ball", "capsule", "wedge")  # not bundled categories: the unknown-object path
 
 
@@ -114,8 +116,14 @@ def render(
     rng: np.random.Generator,
     noise: bool = True,
     table_size: float = 1.2,
+    method: str = "splat",
 ) -> Scene:
-    """Render depth, color and ground-truth masks of objects on a table (z = 0)."""
+    """Render depth, color and ground-truth masks of objects on a table (z = 0). ``method``:
+    ``"splat"`` (a z-buffer of dense surface samples, about 1 s at 640x480) or ``"raycast"``
+    (open3d's RaycastingScene, exact and about 20x faster); the same shading and sensor model
+    follow either."""
+    if method not in ("splat", "raycast"):
+        raise ValueError(f"method: {method!r} is not splat or raycast")
     h, w = camera.height, camera.width
     world_to_cam = np.linalg.inv(camera_pose)
     # table: intersect each pixel's ray with z = 0
@@ -137,7 +145,9 @@ def render(
     wood = 0.55 + 0.05 * np.sin(hit[..., 0] * 60.0)[..., None]
     colors[:] = np.array([0.8, 0.62, 0.45]) * np.where(on_table[..., None], wood, 0.3)
     palette = rng.uniform(0.15, 0.95, size=(len(objects), 3))
-    for k, obj in enumerate(objects):
+    if method == "raycast" and objects:
+        _raycast(objects, rays_w, origin, palette, depth, labels, colors)
+    for k, obj in enumerate(objects if method == "splat" else []):
         # splat surface samples at most half a pixel apart where the object is nearest, or
         # the table shows through the gaps (holes in the depth and the masks)
         near_z = max(
@@ -147,7 +157,7 @@ def render(
         spacing = 0.5 * near_z / max(camera.fx, camera.fy)
         n = int(np.clip(obj.mesh.area / spacing**2, 40_000, 4_000_000))
         pts, face_idx = trimesh.sample.sample_surface(obj.mesh, n, seed=int(rng.integers(2**31)))
-        shade = 0.55 + 0.45 * np.abs(obj.mesh.face_normals[face_idx] @ np.array([0.3, -0.4, 0.87]))
+        shade = 0.55 + 0.45 * np.abs(obj.mesh.face_normals[face_idx] @ LIGHT)
         cam = pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
         z = cam[:, 2]
         ok = z > 0.05
@@ -191,6 +201,43 @@ def render(
     return Scene(
         RGBDFrame(color, depth_units, cam, frame_id="synthetic"), objects, labels, camera_pose
     )
+
+
+def _raycast(
+    objects: list[SceneObject],
+    rays_w: np.ndarray,
+    origin: np.ndarray,
+    palette: np.ndarray,
+    depth: np.ndarray,
+    labels: np.ndarray,
+    colors: np.ndarray,
+) -> None:
+    """Cast every pixel's ray (``rays_w``: (H, W, 3) world directions with camera-frame z = 1,
+    so the hit distance is the depth) at the objects; where one is nearer than ``depth``
+    (H, W; the table or inf), write its depth, label and shaded colour in place."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    ids = {}
+    for k, obj in enumerate(objects):
+        vertices = o3d.core.Tensor.from_numpy(
+            np.ascontiguousarray(obj.mesh.vertices, dtype=np.float32)
+        )
+        faces = o3d.core.Tensor.from_numpy(np.ascontiguousarray(obj.mesh.faces, dtype=np.uint32))
+        ids[scene.add_triangles(vertices, faces)] = k
+    h, w = depth.shape
+    rays = np.concatenate([np.broadcast_to(origin, (h, w, 3)), rays_w], -1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+    t = hit["t_hit"].numpy()
+    geometry = hit["geometry_ids"].numpy().astype(np.int64)
+    face = hit["primitive_ids"].numpy().astype(np.int64)
+    nearer = np.isfinite(t) & (t < depth)
+    depth[nearer] = t[nearer]
+    for gid, k in ids.items():
+        sel = nearer & (geometry == gid)
+        shade = 0.55 + 0.45 * np.abs(objects[k].mesh.face_normals[face[sel]] @ LIGHT)
+        labels[sel] = k
+        colors[sel] = palette[k] * shade[:, None]
 
 
 def tabletop_scene(
@@ -238,10 +285,12 @@ def clutter_scene(
     p_lying: float = 0.35,
     p_stacked: float = 0.3,
     noise: bool = True,
+    method: str = "raycast",
 ) -> Scene:
     """Cluttered objects with ground truth: each placed 0 to ``max_gap_m`` from one already
     on the table (touching, or nearly), some lying on their side, and a small one now and then
-    standing on top of a box. Same renderer and noise model as :func:`tabletop_scene`."""
+    standing on top of a box. Same shading and noise model as :func:`tabletop_scene`, ray cast
+    by default (clutter at scale needs the faster renderer)."""
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(seed)
@@ -302,4 +351,4 @@ def clutter_scene(
         placed.append(SceneObject(cat, world, pose))
     centre = np.mean([o.mesh.bounds.mean(0) for o in placed], axis=0) if placed else np.zeros(3)
     pose = orbit_camera(centre[:2], distance, elevation_deg, rng.uniform(0, 2 * np.pi))
-    return render(placed, camera, pose, rng, noise=noise)
+    return render(placed, camera, pose, rng, noise=noise, method=method)
