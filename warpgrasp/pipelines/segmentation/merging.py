@@ -226,14 +226,15 @@ def merge_parts(
 
 
 def renumber(labels: np.ndarray) -> np.ndarray:
-    """Labels 1..n by size, largest first; 0 stays 0."""
-    ids, inverse = np.unique(labels, return_inverse=True)
-    sizes = np.bincount(inverse.ravel())
-    keep = ids > 0
-    order = np.argsort(-np.where(keep, sizes, -1), kind="stable")[: int(keep.sum())]
-    relabel = np.zeros(len(ids), dtype=np.int32)
+    """Labels 1..n by size, largest first; 0 stays 0. (A bincount, not np.unique, which sorts
+    every pixel: 20 ms a call at 640x480.)"""
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    present = np.flatnonzero(sizes)
+    order = present[np.argsort(-sizes[present], kind="stable")]
+    relabel = np.zeros(len(sizes), dtype=np.int32)
     relabel[order] = np.arange(1, len(order) + 1)
-    return relabel[inverse].reshape(labels.shape)
+    return relabel[labels]
 
 
 def relabel_like(labels: np.ndarray, joined: np.ndarray) -> np.ndarray:
