@@ -116,6 +116,13 @@ def test_bad_demonstrations_are_refused(tmp_path: Path, two_mugs) -> None:
                 "no shape model",
             ),
             ({"category": "mug", "gripper_pose": "[[1, 0]]", "name": "x"}, "4x4"),
+            # pose objects that say too little (each was a 500 or a reset connection)
+            ({"category": "mug", "gripper_pose": "{}", "name": "x"}, "needs matrix"),
+            (
+                {"category": "mug", "gripper_pose": '{"matrix": [[1, 0, 0], [0]]}', "name": "x"},
+                "numbers",
+            ),
+            ({"category": "mug", "gripper_pose": "not json", "name": "x"}, "not valid JSON"),
             (
                 {"category": "mug", "gripper_pose": json.dumps(pose.tolist()), "name": "x"},
                 "say which",
@@ -136,6 +143,8 @@ def test_bad_demonstrations_are_refused(tmp_path: Path, two_mugs) -> None:
             )
             assert r.status_code == 422, (extra, r.text)
             assert message in r.json()["detail"], (message, r.json())
+            if "gripper_pose" in message or extra["gripper_pose"] in ("{}", "not json"):
+                assert r.json()["field"] == "gripper_pose"
         assert httpx.get(f"{url}/v1/demonstrations").json()["demonstrations"] == []
 
 
@@ -190,3 +199,81 @@ def test_demonstration_through_the_cli(tmp_path: Path, two_mugs) -> None:
         timeout=60,
     )
     assert bad.returncode == 2 and "no demonstration" in bad.stderr
+
+
+def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli(
+    tmp_path: Path, two_mugs
+) -> None:
+    """The Pose object of a /predict answer goes back as it is: POST /v1/demonstrations and
+    `warpgrasp demo add` take it, and the demonstration it records ranks first on the object."""
+    scene, _, box = two_mugs
+    with live_server({"WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path / "demos")}) as url:
+        files, data = frame_form(scene)
+        before = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        x0, _, x1, _ = box
+        mine = max(  # the predicted object over the first mug
+            before["objects"],
+            key=lambda o: min(o["box_xyxy"][2], x1) - max(o["box_xyxy"][0], x0),
+        )
+        grasp_pose = mine["grasps"][0]["pose"]  # {"matrix", "position", "quaternion_xyzw"}
+        r = httpx.post(
+            f"{url}/v1/demonstrations",
+            files=files,
+            timeout=120,
+            data={
+                **data,
+                "category": "mug",
+                "gripper_pose": json.dumps(grasp_pose),
+                "name": "from_predict",
+                "box": json.dumps(box),
+            },
+        )
+        assert r.status_code == 201, r.text
+        after = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        same = [o for o in after["objects"] if o["box_xyxy"] == mine["box_xyxy"]]
+        assert same and same[0]["grasps"][0]["source"] == "from_predict"
+    frame_dir = scene.frame.save(tmp_path / "frame")
+    (tmp_path / "pose.json").write_text(json.dumps(grasp_pose))
+    out = subprocess.run(
+        [
+            EXE,
+            "demo",
+            "add",
+            str(frame_dir),
+            "--class",
+            "mug",
+            "--gripper-pose",
+            str(tmp_path / "pose.json"),
+            "--name",
+            "cli_from_predict",
+            "--box",
+            ",".join(map(str, box)),
+            "--dir",
+            str(tmp_path / "cli_demos"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    (tmp_path / "bad.json").write_text("{}")
+    bad = subprocess.run(
+        [
+            EXE,
+            "demo",
+            "add",
+            str(frame_dir),
+            "--class",
+            "mug",
+            "--gripper-pose",
+            str(tmp_path / "bad.json"),
+            "--name",
+            "bad",
+            "--dir",
+            str(tmp_path / "cli_demos"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode == 2 and "--gripper-pose: needs matrix" in bad.stderr

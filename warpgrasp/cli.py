@@ -214,17 +214,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
             raise CLIError(str(exc)) from None
         print(f"removed {args.name}")
         return 0
-    from .frames import FrameError, RGBDFrame
+    from .frames import FrameError, RGBDFrame, parse_pose
     from .models.zoo import available, load_model
     from .pipelines.demonstrations import record_demonstration
 
     try:
         frame = RGBDFrame.load(args.frame_dir)
-        pose = np.asarray(json.loads(Path(args.gripper_pose).read_text()), dtype=np.float64)
+        pose = parse_pose(json.loads(Path(args.gripper_pose).read_text()), "--gripper-pose")
     except FrameError as exc:
         raise CLIError(str(exc)) from None
-    except (OSError, ValueError, TypeError) as exc:
-        raise CLIError(f"--gripper-pose: need a JSON file holding a 4x4 matrix ({exc})") from None
+    except (OSError, ValueError) as exc:
+        raise CLIError(
+            f"--gripper-pose: need a JSON file holding a 4x4 matrix or a pose object ({exc})"
+        ) from None
     box = tuple(float(v) for v in args.box.split(",")) if args.box else None
     pixel = tuple(int(v) for v in args.pixel.split(",")) if args.pixel else None
     if box is not None and len(box) != 4:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,10 @@ class FrameError(ValueError):
 def rigid_transform(value: Any, field_name: str) -> np.ndarray:
     """``value`` as a (4, 4) float64 rigid transform (orthonormal rotation, last row 0 0 0 1),
     or a :class:`FrameError` naming ``field_name``."""
-    e = np.asarray(value, dtype=np.float64)
+    try:
+        e = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:  # ragged lists, text, objects
+        raise FrameError(field_name, f"must be a finite 4x4 matrix of numbers ({exc})") from None
     if e.shape != (4, 4) or not np.isfinite(e).all():
         raise FrameError(field_name, f"must be a finite 4x4 matrix, got shape {e.shape}")
     r = e[:3, :3]
@@ -45,6 +49,63 @@ def rigid_transform(value: Any, field_name: str) -> np.ndarray:
             field_name, "must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
         )
     return e
+
+
+def parse_pose(value: Any, field_name: str) -> np.ndarray:
+    """A pose in any form the project writes one, as a (4, 4) rigid transform: a 4x4 matrix
+    (nested lists or an array), or the :class:`~warpgrasp.results.Pose` object of a result,
+    ``{"matrix": ...}`` or ``{"position": [x, y, z], "quaternion_xyzw": [x, y, z, w]}`` (when
+    both are given they must agree). Anything else is a :class:`FrameError` naming
+    ``field_name`` and what was wrong, so a grasp's ``pose`` copied from a ``/predict`` answer
+    can be handed back as it is (the ``Pose`` model itself too)."""
+    if hasattr(value, "model_dump"):  # a pydantic Pose
+        value = value.model_dump()
+    if isinstance(value, Mapping):
+        unknown = set(value) - {"matrix", "position", "quaternion_xyzw"}
+        if unknown:
+            raise FrameError(field_name, f"unknown keys {sorted(unknown)}")
+        from_parts = None
+        if "position" in value or "quaternion_xyzw" in value:
+            from_parts = _pose_from_parts(value, field_name)
+        if "matrix" in value:
+            m = rigid_transform(value["matrix"], f"{field_name}.matrix")
+            if from_parts is not None and not np.allclose(m, from_parts, atol=1e-4):
+                raise FrameError(
+                    field_name, "matrix and position/quaternion_xyzw describe different poses"
+                )
+            return m
+        if from_parts is None:
+            raise FrameError(
+                field_name, "needs matrix, or position and quaternion_xyzw (got an empty object)"
+            )
+        return from_parts
+    if isinstance(value, (str, bytes)):
+        raise FrameError(field_name, "must be a 4x4 matrix or a pose object, not text")
+    return rigid_transform(value, field_name)
+
+
+def _pose_from_parts(value: Mapping[str, Any], field_name: str) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    try:
+        t = np.asarray(value["position"], dtype=np.float64)
+        q = np.asarray(value["quaternion_xyzw"], dtype=np.float64)
+    except KeyError as exc:
+        raise FrameError(
+            field_name, f"position and quaternion_xyzw go together; {exc} is missing"
+        ) from None
+    except (TypeError, ValueError) as exc:
+        raise FrameError(
+            field_name, f"position and quaternion_xyzw must be numbers ({exc})"
+        ) from None
+    if t.shape != (3,) or not np.isfinite(t).all():
+        raise FrameError(f"{field_name}.position", f"must be 3 finite numbers, got shape {t.shape}")
+    if q.shape != (4,) or not np.isfinite(q).all() or not 0.99 < np.linalg.norm(q) < 1.01:
+        raise FrameError(f"{field_name}.quaternion_xyzw", "must be a unit quaternion [x, y, z, w]")
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_quat(q).as_matrix()  # scipy's order is [x, y, z, w] too
+    m[:3, 3] = t
+    return m
 
 
 @dataclass(frozen=True)

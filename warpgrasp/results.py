@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .frames import rigid_transform
+from .frames import parse_pose
 from .models.shape.rotations import matrix_to_quaternion_xyzw
 
 
@@ -205,4 +205,4 @@ class PredictResult(BaseModel):
 
 
 def _rigid(value: Any) -> np.ndarray:
-    return rigid_transform(value, "camera_to_world")
+    return parse_pose(value, "camera_to_world")

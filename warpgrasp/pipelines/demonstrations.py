@@ -7,10 +7,11 @@ import re
 import threading
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ..frames import RGBDFrame
+from ..frames import FrameError, RGBDFrame, parse_pose
 from ..models.grasping.demonstration import (
     Demonstration,
     DemonstrationError,
@@ -91,7 +92,7 @@ def record_demonstration(
     pipeline: Pipeline,
     frame: RGBDFrame,
     category: str,
-    gripper_pose: np.ndarray,
+    gripper_pose: Any,
     name: str,
     box: tuple[float, float, float, float] | None = None,
     pixel: tuple[int, int] | None = None,
@@ -99,16 +100,12 @@ def record_demonstration(
     world: bool = False,
 ) -> Demonstration:
     """Fit the chosen object and record what the gripper at ``gripper_pose`` (camera frame, or
-    world frame with ``world`` and the frame's extrinsics) holds of it."""
-    pose = np.asarray(gripper_pose, dtype=np.float64)
-    if pose.shape != (4, 4) or not np.isfinite(pose).all():
-        raise DemonstrationError("gripper_pose must be a finite 4x4 matrix")
-    if not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-3) or not np.allclose(
-        pose[3], [0, 0, 0, 1]
-    ):
-        raise DemonstrationError(
-            "gripper_pose must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
-        )
+    world frame with ``world`` and the frame's extrinsics) holds of it. ``gripper_pose``: any
+    form :func:`~warpgrasp.frames.parse_pose` takes (a 4x4 matrix, or a result's pose object)."""
+    try:
+        pose = parse_pose(gripper_pose, "gripper_pose")
+    except FrameError as exc:
+        raise DemonstrationError(str(exc)) from None
     if world:
         if frame.camera.extrinsics is None:
             raise DemonstrationError("a world-frame gripper_pose needs camera.extrinsics")

@@ -28,7 +28,14 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
 
 from .. import __version__
-from ..frames import CameraIntrinsics, FrameError, RGBDFrame, decode_color, decode_depth
+from ..frames import (
+    CameraIntrinsics,
+    FrameError,
+    RGBDFrame,
+    decode_color,
+    decode_depth,
+    parse_pose,
+)
 from ..results import PredictOptions, PredictResult
 from ..settings import Settings
 from ..viewer import UPLOAD_PAGE
@@ -425,7 +432,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         depth: Annotated[UploadFile, File(description="16-bit PNG aligned to color")],
         camera: Annotated[str, Form(description="camera.json text")],
         category: Annotated[str, Form(description="the object's category, e.g. mug")],
-        gripper_pose: Annotated[str, Form(description="4x4 gripper pose at grasp time, JSON")],
+        gripper_pose: Annotated[
+            str,
+            Form(
+                description="gripper pose at grasp time, JSON: a 4x4 matrix or a pose object "
+                "(a grasp's `pose` from /predict)"
+            ),
+        ],
         name: Annotated[str, Form(description="a name for the demonstration")],
         box: Annotated[str | None, Form(description="[x0, y0, x1, y1] around the object")] = None,
         pixel: Annotated[str | None, Form(description="[x, y] on the object")] = None,
@@ -443,12 +456,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 503, "the service is still loading its models", headers={"Retry-After": "2"}
             )
         try:
-            pose = json.loads(gripper_pose)
+            pose = parse_pose(json.loads(gripper_pose), "gripper_pose")
+        except json.JSONDecodeError as exc:
+            return _error(422, f"gripper_pose: not valid JSON ({exc})", "gripper_pose")
+        except FrameError as exc:
+            return _error(422, str(exc), "gripper_pose")
+        try:
             box_v = tuple(float(v) for v in json.loads(box)) if box else None
             pixel_v = tuple(int(v) for v in json.loads(pixel)) if pixel else None
         except (json.JSONDecodeError, TypeError, ValueError) as exc:
             return _error(
-                422, f"gripper_pose/box/pixel: not valid JSON numbers ({exc})", "gripper_pose"
+                422, f"box/pixel: not valid JSON numbers ({exc})", "box" if box else "pixel"
             )
         if box_v is not None and len(box_v) != 4:
             return _error(422, "box: must be [x0, y0, x1, y1]", "box")
