@@ -277,3 +277,24 @@ def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli
         timeout=300,
     )
     assert bad.returncode == 2 and "--gripper-pose: needs matrix" in bad.stderr
+
+
+def test_a_failed_self_check_is_recorded_as_unknown_not_infinity(two_mugs, monkeypatch) -> None:
+    """When the second fit cannot carry the demonstration, its self-error has no finite value:
+    it is recorded as None (JSON null; infinity is no JSON), ranked as the worst self-error."""
+    import warpgrasp.pipelines.demonstrations as demos_module
+    from warpgrasp.models.zoo import available, load_model
+    from warpgrasp.pipelines.grasp import WORST_SELF_ERROR_MM, self_error_mm
+    from warpgrasp.pipelines.predict import Pipeline
+
+    scene, pose, box = two_mugs
+    monkeypatch.setattr(demos_module, "transfer", lambda *a, **k: None)
+    pipeline = Pipeline({n: load_model(n) for n in available()})
+    demo = demos_module.record_demonstration(
+        pipeline, scene.frame, "mug", pose, "unchecked", tuple(map(float, box))
+    )
+    assert demo.metadata["self_error_mm"] is None
+    json.dumps(demo.metadata, allow_nan=False)  # strict JSON: raises on inf or nan
+    assert self_error_mm(demo.metadata) == WORST_SELF_ERROR_MM
+    assert self_error_mm({"self_error_mm": float("inf")}) == WORST_SELF_ERROR_MM
+    assert self_error_mm({"self_error_mm": 3.5}) == 3.5

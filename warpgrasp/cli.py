@@ -262,7 +262,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     path = store.save(demo)
     print(
         f"wrote {path}: {demo.category}, {len(demo.canonical_indices)} held points, "
-        f"width {demo.width_m * 1000:.0f} mm, self-error {demo.metadata['self_error_mm']} mm"
+        f"width {demo.width_m * 1000:.0f} mm, self-error "
+        + (
+            "unknown (a second fit of the object could not carry it)"
+            if demo.metadata["self_error_mm"] is None
+            else f"{demo.metadata['self_error_mm']} mm"
+        )
     )
     return 0
 

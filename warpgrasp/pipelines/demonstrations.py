@@ -135,11 +135,12 @@ def record_demonstration(
         obj.points, up, replace(pipeline.shapes.fit_config, mode=mode, seed=1), obj.free_space
     )
     back = transfer(demo, refit.completed, g)
-    err = float("inf") if back is None else float(np.linalg.norm(back.pose[:3, 3] - pose[:3, 3]))
+    # None when the second fit cannot carry it at all (no finite figure to give; JSON has none)
+    err = None if back is None else float(np.linalg.norm(back.pose[:3, 3] - pose[:3, 3]))
     demo.metadata.update(
         {
             "source": "user",
-            "self_error_mm": round(err * 1000, 2),
+            "self_error_mm": None if err is None else round(err * 1000, 2),
             "frame_id": frame.frame_id,
             "fit_observed_mm": round(fit.observed_chamfer_m * 1000, 2),
         }

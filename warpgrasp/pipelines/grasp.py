@@ -23,6 +23,19 @@ from .shape import ShapedObject, plane_frame_extents
 SCENE_VOXEL_M = 0.005  # the obstacle points' spacing (the scene's, see Pipeline._scene_points)
 
 
+WORST_SELF_ERROR_MM = 25.0  # the ranking's cap on a demonstration's self-prediction error
+
+
+def self_error_mm(metadata: dict) -> float:
+    """A user demonstration's self-prediction error for ranking: its recorded figure, or the
+    worst the ranking counts when it has none (its self-check transfer failed; files of older
+    versions wrote that as infinity)."""
+    err = metadata.get("self_error_mm", 0.0)
+    if err is None or not np.isfinite(float(err)):
+        return WORST_SELF_ERROR_MM
+    return float(err)
+
+
 @dataclass
 class Candidate:
     pose: np.ndarray  # gripper -> camera
@@ -98,10 +111,7 @@ class GraspStage:
             for demo in [d for c in categories for d in self.demos.get(c, [])]:
                 t = transfer(demo, obj.fit.completed, self.gripper)
                 if t is not None and demo.metadata.get("source") == "user":
-                    extra = {
-                        "user": 1.0,
-                        "self_error_mm": float(demo.metadata.get("self_error_mm", 0.0)),
-                    }
+                    extra = {"user": 1.0, "self_error_mm": self_error_mm(demo.metadata)}
                     cands.append(
                         Candidate(
                             t.pose,
@@ -350,4 +360,4 @@ class GraspStage:
         # a user's demonstration is what they asked for: ahead of the bundled ones, ranked among
         # themselves by how well each predicts itself (the paper's heuristic)
         if c.parts.get("user"):
-            c.score += 0.1 - 0.002 * min(25.0, c.parts.get("self_error_mm", 0.0))
+            c.score += 0.1 - 0.002 * min(WORST_SELF_ERROR_MM, c.parts.get("self_error_mm", 0.0))
