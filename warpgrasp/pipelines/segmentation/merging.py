@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from .proposals import renumber
+
 
 @dataclass(frozen=True)
 class MergeConfig:
@@ -223,18 +225,6 @@ def merge_parts(
             touched.update((part, whole))
         labels = relabel[labels]
     return renumber(labels)
-
-
-def renumber(labels: np.ndarray) -> np.ndarray:
-    """Labels 1..n by size, largest first; 0 stays 0. (A bincount, not np.unique, which sorts
-    every pixel: 20 ms a call at 640x480.)"""
-    sizes = np.bincount(labels.ravel())
-    sizes[0] = 0
-    present = np.flatnonzero(sizes)
-    order = present[np.argsort(-sizes[present], kind="stable")]
-    relabel = np.zeros(len(sizes), dtype=np.int32)
-    relabel[order] = np.arange(1, len(order) + 1)
-    return relabel[labels]
 
 
 def relabel_like(labels: np.ndarray, joined: np.ndarray) -> np.ndarray:

@@ -17,16 +17,21 @@ def seed_regions(
     inner = area & ~cuts
     if erode_px > 0:
         inner = ndimage.binary_erosion(inner, iterations=erode_px)
-    lab, n = ndimage.label(inner)
-    if n == 0:
-        return lab.astype(np.int32)
-    sizes = np.bincount(lab.ravel())
+    lab, _ = ndimage.label(inner)
+    lab[np.bincount(lab.ravel())[lab] < min_pixels] = 0
+    return renumber(lab)
+
+
+def renumber(labels: np.ndarray) -> np.ndarray:
+    """Labels 1..n by size, largest first; 0 stays 0. (A bincount, not np.unique, which sorts
+    every pixel: 20 ms a call at 640x480.)"""
+    sizes = np.bincount(labels.ravel())
     sizes[0] = 0
-    keep = np.flatnonzero(sizes >= min_pixels)
-    order = keep[np.argsort(-sizes[keep], kind="stable")]
-    relabel = np.zeros(n + 1, dtype=np.int32)
+    present = np.flatnonzero(sizes)
+    order = present[np.argsort(-sizes[present], kind="stable")]
+    relabel = np.zeros(len(sizes), dtype=np.int32)
     relabel[order] = np.arange(1, len(order) + 1)
-    return relabel[lab]
+    return relabel[labels]
 
 
 def grow_regions(labels: np.ndarray, into: np.ndarray, max_px: float) -> np.ndarray:
