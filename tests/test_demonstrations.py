@@ -36,6 +36,15 @@ def two_mugs():
     return scene, gripper_cam, box
 
 
+def demo_add(frame_dir: Path, pose_file: Path, name: str, folder: Path, box=None):
+    """`warpgrasp demo add` of a mug, as a user types it."""
+    args = [EXE, "demo", "add", str(frame_dir), "--class", "mug", "--gripper-pose", str(pose_file)]
+    args += ["--name", name, "--dir", str(folder)]
+    if box is not None:
+        args += ["--box", ",".join(map(str, box))]
+    return subprocess.run(args, capture_output=True, text=True, timeout=300)
+
+
 def frame_form(scene):
     f = scene.frame
     return (
@@ -153,27 +162,7 @@ def test_demonstration_through_the_cli(tmp_path: Path, two_mugs) -> None:
     frame_dir = scene.frame.save(tmp_path / "frame")
     (tmp_path / "pose.json").write_text(json.dumps(pose.tolist()))
     demos = tmp_path / "demos"
-    out = subprocess.run(
-        [
-            EXE,
-            "demo",
-            "add",
-            str(frame_dir),
-            "--class",
-            "mug",
-            "--gripper-pose",
-            str(tmp_path / "pose.json"),
-            "--name",
-            "cli_rim",
-            "--box",
-            ",".join(map(str, box)),
-            "--dir",
-            str(demos),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    out = demo_add(frame_dir, tmp_path / "pose.json", "cli_rim", demos, box)
     assert out.returncode == 0, out.stderr
     assert (demos / "cli_rim.npz").is_file()
     listed = subprocess.run(
@@ -234,48 +223,12 @@ def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli
         assert same and same[0]["grasps"][0]["source"] == "from_predict"
     frame_dir = scene.frame.save(tmp_path / "frame")
     (tmp_path / "pose.json").write_text(json.dumps(grasp_pose))
-    out = subprocess.run(
-        [
-            EXE,
-            "demo",
-            "add",
-            str(frame_dir),
-            "--class",
-            "mug",
-            "--gripper-pose",
-            str(tmp_path / "pose.json"),
-            "--name",
-            "cli_from_predict",
-            "--box",
-            ",".join(map(str, box)),
-            "--dir",
-            str(tmp_path / "cli_demos"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    out = demo_add(
+        frame_dir, tmp_path / "pose.json", "cli_from_predict", tmp_path / "cli_demos", box
     )
     assert out.returncode == 0, out.stderr
     (tmp_path / "bad.json").write_text("{}")
-    bad = subprocess.run(
-        [
-            EXE,
-            "demo",
-            "add",
-            str(frame_dir),
-            "--class",
-            "mug",
-            "--gripper-pose",
-            str(tmp_path / "bad.json"),
-            "--name",
-            "bad",
-            "--dir",
-            str(tmp_path / "cli_demos"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    bad = demo_add(frame_dir, tmp_path / "bad.json", "bad", tmp_path / "cli_demos")
     assert bad.returncode == 2 and "--gripper-pose: needs matrix" in bad.stderr
 
 
