@@ -132,9 +132,24 @@ class _Core:
                 return min(float(after), self.max_backoff_s)
         return min(self.backoff_s * (2**attempt) * (1 + 0.25 * random.random()), self.max_backoff_s)
 
+    def after_failure(self, attempt: int, method: str, exc: httpx.TransportError) -> float:
+        """Seconds to wait before sending again after a transport failure; raises the
+        WarpgraspError that says what happened when it is not to be sent again. Sent again only when the server cannot have the request: the connection was
+        never made (refused, or timed out connecting), or the method is a read (GET, HEAD).
+        A POST that went out and got no answer (a read timeout, the connection dropped
+        mid-request) is not sent again: the server may be working on that frame, and a second
+        copy would queue it twice."""
+        never_sent = isinstance(exc, (httpx.ConnectError, httpx.ConnectTimeout))
+        if never_sent or (method in ("GET", "HEAD") and isinstance(exc, httpx.TransportError)):
+            wait = self.delay(attempt, None)
+            if wait is not None:
+                return wait
+            if never_sent:
+                raise WarpgraspError(None, f"cannot reach {self.base_url}: {exc}") from exc
+        raise self.no_answer(exc) from exc
+
     def no_answer(self, exc: httpx.TransportError) -> WarpgraspError:
-        """The request went out and no answer came. Not retried: the server may still be
-        working on the frame, and sending it again would queue it twice."""
+        """The request went out and no answer came."""
         if isinstance(exc, httpx.TimeoutException):
             what = f"no answer from {self.base_url} within the {self.timeout} s timeout"
         else:
@@ -178,21 +193,15 @@ class Client:
     def _send(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
         attempt = 0
         while True:
-            response: httpx.Response | None = None
             try:
                 response = self._http.request(method, path, **kwargs)
-            except (httpx.ConnectError, httpx.RemoteProtocolError) as exc:
-                wait = self._core.delay(attempt, None)
-                if wait is None:
-                    raise WarpgraspError(
-                        None, f"cannot reach {self._core.base_url}: {exc}"
-                    ) from exc
-            except httpx.TransportError as exc:  # a timeout mid-request: not retried
-                raise self._core.no_answer(exc) from exc
+            except httpx.TransportError as exc:
+                wait = self._core.after_failure(attempt, method, exc)
             else:
-                wait = self._core.delay(attempt, response)
-                if wait is None:
+                retry_in = self._core.delay(attempt, response)
+                if retry_in is None:
                     return self._core.decode(response)
+                wait = retry_in
             time.sleep(wait)
             attempt += 1
 
@@ -251,21 +260,15 @@ class AsyncClient:
     async def _send(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
         attempt = 0
         while True:
-            response: httpx.Response | None = None
             try:
                 response = await self._http.request(method, path, **kwargs)
-            except (httpx.ConnectError, httpx.RemoteProtocolError) as exc:
-                wait = self._core.delay(attempt, None)
-                if wait is None:
-                    raise WarpgraspError(
-                        None, f"cannot reach {self._core.base_url}: {exc}"
-                    ) from exc
-            except httpx.TransportError as exc:  # a timeout mid-request: not retried
-                raise self._core.no_answer(exc) from exc
+            except httpx.TransportError as exc:
+                wait = self._core.after_failure(attempt, method, exc)
             else:
-                wait = self._core.delay(attempt, response)
-                if wait is None:
+                retry_in = self._core.delay(attempt, response)
+                if retry_in is None:
                     return self._core.decode(response)
+                wait = retry_in
             await asyncio.sleep(wait)
             attempt += 1
 
