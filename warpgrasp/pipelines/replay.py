@@ -9,6 +9,7 @@ already recorded (a torn last line is dropped first); nothing is ever written in
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -127,8 +128,23 @@ def read_results(path: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _safe_name(frame_id: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in frame_id) or "frame"
+def _plain(text: str) -> str:
+    """``text`` with every character but ASCII letters, digits, ``-``, ``_`` and ``.`` as ``_``."""
+    return "".join(c if (c.isascii() and c.isalnum()) or c in "-_." else "_" for c in text)
+
+
+def output_name(frame_id: str) -> str:
+    """The file name (no extension) of a frame's view and mesh folder; distinct frame ids get
+    distinct names, on case-insensitive file systems too. An id that is already a plain
+    lower-case name of at most 100 characters is kept as it is; any other gets a plain prefix
+    and ``~`` with a hash of the whole id (``a b`` -> ``a_b~…``: ``~`` is never in a kept
+    name, so it cannot meet the frame really named ``a_b``)."""
+    plain = _plain(frame_id)
+    if plain == frame_id and frame_id == frame_id.lower() and 0 < len(frame_id) <= 100:
+        if not frame_id.startswith("."):
+            return frame_id
+    digest = hashlib.sha1(frame_id.encode("utf-8", "surrogatepass")).hexdigest()[:10]
+    return f"{plain[:60].lstrip('.') or 'frame'}~{digest}"
 
 
 class Replay:
@@ -212,14 +228,14 @@ class Replay:
         self, frame_id: str, frame: RGBDFrame, result: PredictResult
     ) -> dict[str, str]:
         """Mesh files and the view, written before the line that points at them."""
-        name = _safe_name(frame_id)
+        name = output_name(frame_id)
         meshes = [o.mesh.to_trimesh() if o.mesh is not None else None for o in result.objects]
         files: dict[str, str] = {}
         if self.config.meshes != "none":
             for obj, mesh in zip(result.objects, meshes, strict=True):
                 if mesh is None:
                     continue
-                rel = f"meshes/{name}/{obj.id:03d}_{_safe_name(obj.label)}.{self.config.meshes}"
+                rel = f"meshes/{name}/{obj.id:03d}_{_plain(obj.label)}.{self.config.meshes}"
                 dest = self.out / rel
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 tmp = dest.with_name(dest.name + ".partial")
@@ -358,7 +374,7 @@ class Replay:
 
             entries = []
             for ln in lines:
-                name = _safe_name(ln["frame_id"])
+                name = output_name(ln["frame_id"])
                 entries.append(
                     {
                         "frame_id": ln["frame_id"],

@@ -1,0 +1,91 @@
+"""Replay's bookkeeping on a stub predictor (fast tier): output names that cannot collide, and a
+failing frame recorded while the batch goes on. The real pipeline's replay is test_replay.py."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from warpgrasp.frames import CameraIntrinsics, RGBDFrame
+from warpgrasp.pipelines.replay import Replay, ReplayConfig, output_name
+from warpgrasp.results import FitInfo, Mesh, ObjectResult, Pose, PredictResult
+
+CAMERA = CameraIntrinsics(32, 24, 30.0, 30.0, 16.0, 12.0, 0.001)
+
+
+def save_frame(folder: Path, value: int) -> None:
+    color = np.full((24, 32, 3), value, np.uint8)
+    RGBDFrame(color, np.full((24, 32), 600, np.uint16), CAMERA).save(folder)
+
+
+def box_of(size_m: float) -> ObjectResult:
+    box = trimesh.creation.box(extents=[size_m] * 3)
+    return ObjectResult(
+        id=0,
+        label="box/with slash",
+        score=0.9,
+        num_points=10,
+        pose=Pose.from_matrix(np.eye(4)),
+        scale=[1.0, 1.0, 1.0],
+        latent=[],
+        fit=FitInfo(loss=0.0, model="box", mode="upright", observed_chamfer_mm=1.0, seconds=0.0),
+        mesh=Mesh(vertices=box.vertices.tolist(), faces=box.faces.tolist()),
+    )
+
+
+def stub_predict(frame: RGBDFrame, options) -> PredictResult:
+    """One box whose size encodes the frame (its colour value), so files can be told apart."""
+    value = int(frame.color[0, 0, 0])
+    if value == 99:
+        raise RuntimeError("this frame fails")
+    return PredictResult(frame_id="x", objects=[box_of(value / 1000)])
+
+
+def test_frame_ids_that_sanitise_alike_get_their_own_files(tmp_path) -> None:
+    ids = ["a b", "a_b", "A_b", "a?b", "ünï", "x" * 150]
+    inp = tmp_path / "in"
+    for k, frame_id in enumerate(ids):
+        save_frame(inp / frame_id, 10 + k)
+    out = tmp_path / "out"
+    summary = Replay(inp, out, [stub_predict], ReplayConfig(meshes="ply")).run()
+    assert summary.ok == len(ids) and summary.complete
+    names = {output_name(i) for i in ids}
+    assert len(names) == len(ids) and len({n.lower() for n in names}) == len(ids)
+    assert output_name("a_b") == "a_b" and output_name("a b").startswith("a_b~")
+    got = [json.loads(t) for t in (out / "results.jsonl").read_text().splitlines()]
+    for line in got:
+        k = ids.index(line["frame_id"])
+        mesh = trimesh.load(out / line["meshes"]["0"])
+        np.testing.assert_allclose(mesh.extents, [(10 + k) / 1000] * 3, atol=1e-6)  # its own
+        name = output_name(line["frame_id"])
+        assert (out / "views" / f"{name}.html").is_file()
+        assert (out / "views" / f"{name}.jpg").is_file()
+        assert "/" not in name and len(name) <= 71
+    assert len(list((out / "views").glob("*.html"))) == len(ids)
+    index = (out / "index.html").read_text()
+    assert all(f"views/{output_name(i)}.html" in index for i in ids)
+
+
+def test_a_failing_frame_is_recorded_and_the_others_complete(tmp_path) -> None:
+    inp = tmp_path / "in"
+    for k, value in enumerate([10, 99, 12]):
+        save_frame(inp / f"f{k}", value)
+    out = tmp_path / "out"
+    summary = Replay(inp, out, [stub_predict], ReplayConfig(meshes="glb", views=False)).run()
+    assert (summary.ok, summary.errors, summary.complete) == (2, 1, True)
+    got = {json.loads(t)["frame_id"]: json.loads(t) for t in (out / "results.jsonl").open()}
+    assert got["f1"]["status"] == "error" and "this frame fails" in got["f1"]["error"]
+    assert got["f1"]["result"] is None
+    assert got["f0"]["status"] == got["f2"]["status"] == "ok"
+    assert not (out / "meshes" / "f1").exists()
+
+
+@pytest.mark.parametrize("frame_id", ["", ".", "..", ".hidden", "CON", "a" * 101])
+def test_awkward_ids_still_get_plain_distinct_names(frame_id) -> None:
+    name = output_name(frame_id)
+    assert name and not name.startswith(".") and "/" not in name
+    assert name != output_name(frame_id + "x")
