@@ -13,7 +13,7 @@ EXTRAS ?= dev,hf,realsense,sim
 DEPS_HASH := $(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
 STAMP := $(VENV)/.installed-$(EXTRAS)-$(DEPS_HASH)
 
-.PHONY: serve test lint format typecheck unit install system-deps test-deps zoo bench clean
+.PHONY: serve test fast lint format typecheck unit install system-deps test-deps zoo bench clean
 
 serve: install
 	$(VENV)/bin/warpgrasp serve --host $(HOST) --port $(PORT)
@@ -61,6 +61,11 @@ typecheck: install
 
 unit: install test-deps
 	$(VENV)/bin/pytest
+
+# The fast tier: fakes at the seams (stub pipeline behind the real app, scripted transports),
+# no servers or subprocesses, under a minute. `make test` runs it and the end-to-end tier.
+fast: install
+	$(VENV)/bin/pytest -m "not slow and not e2e"
 
 # Rebuild the bundled category models from procedural meshes (deterministic).
 zoo: install

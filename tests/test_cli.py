@@ -14,6 +14,8 @@ import pytest
 from warpgrasp.models.shape import procedural
 from warpgrasp.models.zoo import load_model
 
+pytestmark = pytest.mark.e2e
+
 EXE = shutil.which("warpgrasp") or str(Path(sys.executable).with_name("warpgrasp"))
 
 

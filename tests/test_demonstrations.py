@@ -20,6 +20,8 @@ from warpgrasp.synthetic import tabletop_scene
 
 from .live_server import live_server
 
+pytestmark = pytest.mark.e2e
+
 EXE = shutil.which("warpgrasp") or str(Path(sys.executable).with_name("warpgrasp"))
 
 

@@ -127,6 +127,7 @@ def tiny_grounding_dino(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_grounding_dino_end_to_end_with_tiny_weights(tiny_grounding_dino: Path) -> None:
     from warpgrasp.models.detectors.grounding_dino import GroundingDinoDetector
 
@@ -141,6 +142,7 @@ def test_grounding_dino_end_to_end_with_tiny_weights(tiny_grounding_dino: Path) 
         det.detect(image, [])
 
 
+@pytest.mark.slow
 def test_grounding_dino_pipeline_through_settings(tiny_grounding_dino: Path) -> None:
     from warpgrasp.models.zoo import load_model
     from warpgrasp.pipelines.factory import build_pipeline

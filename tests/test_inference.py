@@ -287,6 +287,7 @@ def test_real_clouds_are_explained(
     assert np.all(completed_extent < obs_extent * 2.0 + 0.03)
 
 
+@pytest.mark.slow
 def test_the_naming_refinement_does_not_undo_a_good_quick_fit() -> None:
     """The finalists' refinement starts from the quick fit with fresh Adam moments, whose first
     steps move every parameter by about the learning rate: at the search's rate it kicked

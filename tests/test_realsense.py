@@ -42,6 +42,7 @@ def step_frames(n: int) -> list[RGBDFrame]:
 
 
 @needs_rs
+@pytest.mark.slow
 def test_a_slow_consumer_still_gets_every_frame_in_order(tmp_path) -> None:
     frames = step_frames(4)
     rec = write_recording(frames, tmp_path / "steps.db3")
@@ -57,6 +58,7 @@ def test_a_slow_consumer_still_gets_every_frame_in_order(tmp_path) -> None:
 
 
 @needs_rs
+@pytest.mark.slow
 def test_stopping_early_releases_the_recording(tmp_path) -> None:
     rec = write_recording(step_frames(3), tmp_path / "steps.db3")
     frames = iter_recording(rec)
@@ -67,6 +69,7 @@ def test_stopping_early_releases_the_recording(tmp_path) -> None:
 
 
 @needs_rs
+@pytest.mark.slow
 def test_depth_from_its_own_sensor_comes_back_aligned_to_color(tmp_path) -> None:
     # the depth sensor 15 mm to the color camera's left: a point seen by it at x is at
     # x + 15 mm for the color camera, fx * 0.015 / z pixels further right

@@ -22,6 +22,9 @@ from warpgrasp.frames import RGBDFrame
 from warpgrasp.pipelines.replay import ReplayError, read_results
 from warpgrasp.synthetic import tabletop_scene
 
+# runs the real pipeline on several frames (and, for some tests, servers and subprocesses)
+pytestmark = pytest.mark.slow
+
 EXE = str(Path(sys.executable).with_name("warpgrasp"))
 CLASSES = "box,can"  # keeps naming to two candidates: the tests are about replay, not naming
 

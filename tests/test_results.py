@@ -8,7 +8,7 @@ import trimesh
 
 from warpgrasp.frames import FrameError
 from warpgrasp.models.shape.rotations import random_rotations
-from warpgrasp.results import FitInfo, Grasp, Mesh, ObjectResult, Pose, PredictResult
+from warpgrasp.results import FitInfo, Grasp, MaskRLE, Mesh, ObjectResult, Pose, PredictResult
 
 
 def rigid(rng: np.random.Generator) -> np.ndarray:
@@ -83,3 +83,14 @@ def test_world_helpers_refuse_what_they_cannot_do(result) -> None:
     no_mesh = result.objects[0].model_copy(update={"mesh": None})
     with pytest.raises(ValueError, match="include_mesh"):
         no_mesh.mesh_trimesh()
+
+
+def test_rle_round_trip() -> None:
+    m = np.zeros((5, 7), dtype=bool)
+    m[1:3, 2:6] = True
+    m[0, 0] = True
+    assert np.array_equal(MaskRLE.encode(m).decode(), m)
+    rle = MaskRLE.encode(m)
+    assert (
+        rle.counts[0] == 0 and sum(rle.counts) == 35
+    )  # starts with a (zero-length) background run

@@ -213,6 +213,7 @@ def test_point_score_counts_alone_merged_missed_and_spurious() -> None:
 # -- the whole segmenter ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_rendered_clutter_beats_the_tabletop_segmenter() -> None:
     fs_new, fs_old = [], []
     for seed in (1, 3, 5):
@@ -238,6 +239,7 @@ def test_a_wall_or_a_few_readings_give_no_objects() -> None:
 
 
 @pytest.mark.shared_data
+@pytest.mark.slow
 def test_real_annotated_frames(shared_data: Path) -> None:
     ann = json.loads((shared_data / "annotations.json").read_text())
     alone = objects = 0

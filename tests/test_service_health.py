@@ -8,8 +8,11 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from .live_server import free_port, live_server
+
+pytestmark = pytest.mark.e2e
 
 
 def test_health_ready_and_models_on_a_real_server() -> None:

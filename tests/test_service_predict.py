@@ -1,5 +1,6 @@
 """POST /predict on a real server (uvicorn on 127.0.0.1) through the real SDK: a round trip,
-every bad-input class, auth, overload, and fuzzing of the multipart fields."""
+every bad-input class, auth, graceful shut-down, and fuzzing of the multipart fields. End-to-end
+tier; busy, deadline and loading branches are in test_service_fast.py on a gated stub."""
 
 from __future__ import annotations
 
@@ -15,10 +16,12 @@ from hypothesis import strategies as st
 
 from warpgrasp.clients import AsyncClient, Client, WarpgraspError
 from warpgrasp.frames import encode_png
-from warpgrasp.results import MaskRLE
 from warpgrasp.synthetic import tabletop_scene
 
 from .live_server import live_server
+from .stubs import stub_uvicorn
+
+pytestmark = pytest.mark.e2e
 
 
 @pytest.fixture(scope="module")
@@ -185,30 +188,20 @@ def test_sdk_reports_an_unreachable_server_after_bounded_retries() -> None:
         client.models()
 
 
-def _predict_requests(url: str) -> float:
-    text = httpx.get(f"{url}/metrics").text
-    rows = [x for x in text.splitlines() if x.startswith("warpgrasp_requests_total{")]
-    return sum(float(x.split()[-1]) for x in rows if 'route="/predict"' in x)
-
-
-def test_sdk_timeout_is_a_clear_error_and_the_frame_is_not_sent_again(server, scene) -> None:
-    """A read timeout is not retried (the server is still working on the frame; sending it
-    again would queue it twice) and surfaces as a WarpgraspError that says what happened."""
-    until = time.monotonic() + 120
-    while _in_flight(server) > 0:
-        assert time.monotonic() < until
-        time.sleep(0.1)
-    before = _predict_requests(server)
-    with (
-        Client(server, timeout=0.3, max_retries=3, backoff_s=0.01) as client,
-        pytest.raises(WarpgraspError, match=r"within the 0\.3 s timeout \(ReadTimeout") as info,
-    ):
-        client.predict(scene.frame)  # about a second of work: longer than 0.3 s
-    assert info.value.status is None
-    while _in_flight(server) > 0:  # the server finishes the frame anyway
-        assert time.monotonic() < until
-        time.sleep(0.1)
-    assert _predict_requests(server) == before + 1
+def test_sdk_timeout_is_a_clear_error_and_the_frame_is_not_sent_again() -> None:
+    """A read timeout over a real socket is not retried (the server is still working on the
+    frame; sending it again would queue it twice) and surfaces as a WarpgraspError that says
+    what happened. The frame is held in the worker by a gate, not by being slow."""
+    with stub_uvicorn() as (url, stub):
+        stub.gate = threading.Event()
+        with (
+            Client(url, timeout=0.3, max_retries=3, backoff_s=0.01) as client,
+            pytest.raises(WarpgraspError, match=r"within the 0\.3 s timeout \(ReadTimeout") as info,
+        ):
+            client.predict(tabletop_scene(["mug"], seed=1).frame)
+        assert info.value.status is None
+        stub.gate.set()
+        assert len(stub.frames) == 1  # sent once
 
 
 def test_sdk_camera_argument_is_json_text_a_mapping_or_a_file(server, scene, tmp_path) -> None:
@@ -257,66 +250,11 @@ def test_auth_on() -> None:
         assert info.value.status == 401
 
 
-def test_503_when_saturated_then_recovery(scene) -> None:
-    with live_server({"WARPGRASP_WORKERS": "1", "WARPGRASP_QUEUE_SIZE": "0"}) as url:
-        payload = form(scene, options=json.dumps({"max_objects": 1, "include_mesh": False}))
-        codes: list[int] = []
-
-        def hit() -> None:
-            codes.append(httpx.post(f"{url}/predict", **payload, timeout=120).status_code)
-
-        threads = [threading.Thread(target=hit) for _ in range(4)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        assert codes.count(200) >= 1 and 503 in codes and set(codes) <= {200, 503}
-        r = httpx.post(f"{url}/predict", **payload, timeout=120)
-        assert r.status_code == 200  # recovered
-        # the SDK retries a 503 (honouring Retry-After) and gets through
-        with Client(url, max_retries=6) as client:
-            results = []
-            ts = [
-                threading.Thread(
-                    target=lambda: results.append(client.predict(scene.frame, max_objects=1))
-                )
-                for _ in range(2)
-            ]
-            for t in ts:
-                t.start()
-            for t in ts:
-                t.join()
-            assert len(results) == 2
-
-
 def _in_flight(url: str) -> float:
     text = httpx.get(f"{url}/metrics").text
     return float(
         next(x for x in text.splitlines() if x.startswith("warpgrasp_in_flight ")).split()[1]
     )
-
-
-def test_past_its_deadline_a_request_gets_504_and_its_work_keeps_its_slot(scene) -> None:
-    """A worker thread cannot be interrupted, so work given up on keeps its slot until it ends:
-    the request behind it gets 503 with Retry-After, not a place behind abandoned work (which
-    would pile up unbounded), and the service takes requests again once the worker is free."""
-    env = {"WARPGRASP_WORKERS": "1", "WARPGRASP_QUEUE_SIZE": "0", "WARPGRASP_DEADLINE_S": "0.05"}
-    with live_server(env) as url:
-        payload = form(scene)
-        r = httpx.post(f"{url}/predict", **payload, timeout=60)
-        assert r.status_code == 504, r.text
-        assert "deadline of 0.05 s exceeded" in r.json()["detail"]
-        assert "WARPGRASP_DEADLINE_S" in r.json()["detail"]
-        busy = httpx.post(f"{url}/predict", **payload, timeout=60)  # the frame takes ~1 s
-        assert busy.status_code == 503 and int(busy.headers["Retry-After"]) >= 1
-        assert _in_flight(url) == 1.0
-        until = time.monotonic() + 120
-        while _in_flight(url) > 0:  # the abandoned work finishes and frees its slot
-            assert time.monotonic() < until, "the worker never finished the abandoned frame"
-            time.sleep(0.1)
-        again = httpx.post(f"{url}/predict", **payload, timeout=60)
-        assert again.status_code == 504  # admitted again (and too slow for 50 ms, again)
-        assert httpx.get(f"{url}/healthz").status_code == 200
 
 
 def test_sigterm_lets_the_request_in_flight_finish_then_exits_cleanly(scene) -> None:
@@ -364,17 +302,6 @@ def test_fuzzed_multipart_never_gets_a_500(server, color, depth, camera, options
         timeout=30,
     )
     assert 400 <= r.status_code < 500, r.text
-
-
-def test_rle_round_trip() -> None:
-    m = np.zeros((5, 7), dtype=bool)
-    m[1:3, 2:6] = True
-    m[0, 0] = True
-    assert np.array_equal(MaskRLE.encode(m).decode(), m)
-    rle = MaskRLE.encode(m)
-    assert (
-        rle.counts[0] == 0 and sum(rle.counts) == 35
-    )  # starts with a (zero-length) background run
 
 
 def test_scores_say_how_well_the_named_model_explains_the_object(server, scene) -> None:

@@ -13,6 +13,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 
 from tests.live_server import live_server  # noqa: E402
 
+pytestmark = pytest.mark.e2e
+
 
 @pytest.fixture(scope="module")
 def server():

@@ -103,6 +103,7 @@ def test_the_fingers_stay_centred_on_what_they_hold(scene) -> None:
     assert out.success and out.reason == "held", out
 
 
+@pytest.mark.slow
 def test_grasp_success_benchmark_runs_on_one_scene(tmp_path) -> None:
     out = tmp_path / "trials.json"
     proc = subprocess.run(

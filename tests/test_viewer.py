@@ -23,6 +23,9 @@ from warpgrasp.results import PredictOptions
 from warpgrasp.synthetic import tabletop_scene
 from warpgrasp.viewer import overlay_image, scene_traces, write_view
 
+# runs the real pipeline on several frames (and, for some tests, servers and subprocesses)
+pytestmark = pytest.mark.slow
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 needs_chromium = pytest.mark.skipif(
     CHROMIUM is None, reason="needs Debian's chromium (apt-get install chromium; make test does)"

@@ -50,11 +50,25 @@ REQUEST_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 PUBLIC_GETS = {"/healthz", "/viewer", "/viewer/plotly.min.js"}
 
 
+PipelineBuilder = Callable[[Settings, str], tuple[dict[str, Any], Any]]
+"""``(settings, device) -> (shape models by name, pipeline)``: what start-up loads. The default
+loads the bundled zoo and the configured backends; tests pass a stub pipeline."""
+
+
+def _build_pipeline(settings: Settings, device: str) -> tuple[dict[str, Any], Any]:
+    from ..models.zoo import available, load_model
+    from ..pipelines.factory import build_pipeline
+
+    shape_models = {name: load_model(name) for name in available()}
+    return shape_models, build_pipeline(settings, shape_models, device)
+
+
 class ServiceState:
     """What the running service holds: settings, loaded models and pipeline, readiness."""
 
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, build: PipelineBuilder | None = None):
         self.settings = settings
+        self.build = build or _build_pipeline
         self.ready = False
         self.shape_models: dict[str, Any] = {}
         self.device = "cpu"
@@ -63,6 +77,7 @@ class ServiceState:
         self.admission = Admission(settings.workers, settings.queue_size)
         self.latency_s = 1.0  # running mean of /predict time, for an honest Retry-After
         self.metrics = Metrics()
+        self.demos: Any = None  # the DemonstrationStore, once loaded
 
     def start_pool(self) -> ThreadPoolExecutor:
         self.pool = ThreadPoolExecutor(
@@ -74,13 +89,10 @@ class ServiceState:
         """Run on a worker of ``pool``: the thread that builds the pipeline's tensors should be
         one that runs it (measured: a pipeline built on another thread predicted tabletop_04
         in 7.2-7.9 s instead of 3.4-4.6 s, every torch op of the worker slower)."""
-        from ..models.zoo import available, load_model
-        from ..pipelines.factory import build_pipeline
+        from ..pipelines.demonstrations import DemonstrationStore
 
         self.device = self.settings.resolved_device()
-        self.shape_models = {name: load_model(name) for name in available()}
-        self.pipeline = build_pipeline(self.settings, self.shape_models, self.device)
-        from ..pipelines.demonstrations import DemonstrationStore
+        self.shape_models, self.pipeline = self.build(self.settings, self.device)
 
         self.demos = DemonstrationStore(self.settings.demonstrations_dir)
         self.pipeline.set_user_demonstrations(self.demos.list())
@@ -126,8 +138,8 @@ def _error(
     return JSONResponse(body, status_code=status, headers=headers)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    state = ServiceState(settings or Settings())
+def create_app(settings: Settings | None = None, build: PipelineBuilder | None = None) -> FastAPI:
+    state = ServiceState(settings or Settings(), build)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -511,6 +523,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def delete_demonstration(name: str) -> JSONResponse:
         from ..models.grasping.demonstration import DemonstrationError
 
+        if not state.ready:  # the store and the pipeline exist only once loading is done
+            return _error(
+                503, "the service is still loading its models", headers={"Retry-After": "2"}
+            )
         try:
             gone = state.demos.delete(name)
         except DemonstrationError as exc:

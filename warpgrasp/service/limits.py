@@ -28,13 +28,13 @@ class Admission:
             self._in_flight -= 1
 
 
-class BodyTooLarge(Exception):
-    pass
-
-
 class BodyLimitMiddleware:
     """Pure ASGI: refuse bodies over ``max_bytes`` with 413, by Content-Length when given and by
-    counting otherwise, before the multipart parser buffers them."""
+    counting otherwise, before the multipart parser buffers them.
+
+    Counted bodies are answered from inside ``receive``: the 413 goes out at once and the app
+    is told the client left. (Raising there does not work: FastAPI turns any exception raised
+    while it reads a form into a 400.) Whatever the app sends after that is dropped."""
 
     def __init__(self, app, max_bytes: int):  # type: ignore[no-untyped-def]
         self.app = app
@@ -50,28 +50,31 @@ class BodyLimitMiddleware:
             await _send_413(send, self.max_bytes)
             return
         received = 0
-        started = False
+        started = False  # the app has begun its answer
+        refused = False  # we answered 413 in its place
 
         async def limited_receive():  # type: ignore[no-untyped-def]
-            nonlocal received
+            nonlocal received, refused
+            if refused:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > self.max_bytes:
-                    raise BodyTooLarge
+                if received > self.max_bytes and not started:
+                    refused = True
+                    await _send_413(send, self.max_bytes)
+                    return {"type": "http.disconnect"}
             return message
 
-        async def tracking_send(message):  # type: ignore[no-untyped-def]
+        async def guarded_send(message):  # type: ignore[no-untyped-def]
             nonlocal started
+            if refused:
+                return
             if message["type"] == "http.response.start":
                 started = True
             await send(message)
 
-        try:
-            await self.app(scope, limited_receive, tracking_send)
-        except BodyTooLarge:
-            if not started:
-                await _send_413(send, self.max_bytes)
+        await self.app(scope, limited_receive, guarded_send)
 
 
 async def _send_413(send, max_bytes: int) -> None:  # type: ignore[no-untyped-def]
