@@ -4,6 +4,7 @@ tiny random model the test builds and saves, and backend selection by settings."
 from __future__ import annotations
 
 import importlib.util
+import inspect
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,13 @@ def tiny_grounding_dino(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("gdino")
     words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "mug", "bowl", "box", "a", "cup"]
     (folder / "vocab.txt").write_text("\n".join(words) + "\n")
-    tokenizer = BertTokenizerFast(vocab_file=str(folder / "vocab.txt"))
+    # transformers 5 takes the vocabulary itself and ignores vocab_file (every word became
+    # [UNK]); 4.x takes the file
+    if "vocab" in inspect.signature(BertTokenizerFast.__init__).parameters:
+        tokenizer = BertTokenizerFast(vocab={w: i for i, w in enumerate(words)})
+    else:
+        tokenizer = BertTokenizerFast(vocab_file=str(folder / "vocab.txt"))
+    assert tokenizer.tokenize("mug. bowl.") == ["mug", ".", "bowl", "."]
     image_processor = GroundingDinoImageProcessor(size={"shortest_edge": 64, "longest_edge": 96})
     GroundingDinoProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(
         folder
@@ -137,7 +144,9 @@ def test_grounding_dino_end_to_end_with_tiny_weights(tiny_grounding_dino: Path) 
     assert len(out) > 0
     assert out.boxes.shape == (len(out), 4)
     assert (out.boxes[:, [0, 2]] <= 80).all() and (out.boxes[:, [1, 3]] <= 60).all()
-    assert set(out.labels) <= {"mug", "bowl"} | set(out.labels)
+    # every phrase the model picked out of the prompt comes back as a requested class
+    assert set(out.labels) <= {"mug", "bowl"}
+    assert ((out.scores >= 0) & (out.scores <= 1)).all()
     with pytest.raises(ValueError, match="class names"):
         det.detect(image, [])
 
@@ -154,3 +163,15 @@ def test_grounding_dino_pipeline_through_settings(tiny_grounding_dino: Path) -> 
     scene = tabletop_scene(["mug"], seed=2)
     res = pipe.predict(scene.frame, PredictOptions(classes=["mug"], max_objects=2))
     assert "detect_ms" in res.timings_ms  # the detector ran; random weights may find nothing usable
+
+
+def test_grounding_dino_phrases_map_to_the_requested_classes() -> None:
+    from warpgrasp.models.detectors.grounding_dino import _match
+
+    classes = ["mug", "Teal Bowl"]
+    assert _match(" MUG ", classes) == "mug"  # exact, any case
+    assert _match("teal bowl", classes) == "Teal Bowl"
+    assert _match("a mug", classes) == "mug"  # the phrase holds the class
+    assert _match("bowl", classes) == "Teal Bowl"  # the class holds the phrase
+    assert _match("plate", classes) == "plate"  # neither: the phrase itself
+    assert _match("  ", classes) == "mug"

@@ -140,28 +140,65 @@ def test_missing_files_in_a_saved_frame(tmp_path: Path) -> None:
         RGBDFrame.load(tmp_path / "nope")
 
 
-@settings(max_examples=60, deadline=None)
-@given(
-    st.dictionaries(
-        st.sampled_from(
-            ["width", "height", "fx", "fy", "cx", "cy", "depth_scale", "extrinsics", "x"]
-        ),
-        st.one_of(
-            st.none(),
-            st.integers(-10, 10**6),
-            st.floats(allow_nan=True, allow_infinity=True),
-            st.text(max_size=5),
-            st.lists(st.floats(), max_size=4),
-        ),
-    )
+VALID_CAMERA = {
+    "width": 640,
+    "height": 480,
+    "fx": 615.0,
+    "fy": 615.0,
+    "cx": 320.0,
+    "cy": 240.0,
+    "depth_scale": 0.001,
+    "extrinsics": np.eye(4).tolist(),
+}
+JUNK = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-10, 10**6),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=5),
+    st.lists(st.floats(), max_size=4),
 )
-def test_arbitrary_camera_json_is_accepted_or_named(data: dict) -> None:
-    try:
-        cam = CameraIntrinsics.from_json(json.dumps(data))
-    except FrameError as exc:
-        assert exc.field.startswith("camera")
-    else:  # accepted: then it is sane
-        assert cam.fx > 0 and cam.width >= 1
+
+
+def test_arbitrary_camera_json_is_accepted_exactly_or_refused_by_name() -> None:
+    """A valid camera.json with any of its fields dropped or replaced by junk (and maybe an
+    unknown key): either refused with a FrameError naming the camera, or accepted with every
+    given value kept and sane. Both outcomes must occur, or the test tested nothing."""
+    outcomes: list[str] = []
+
+    @settings(max_examples=150, deadline=None)
+    @given(
+        st.fixed_dictionaries(
+            {},
+            optional={
+                k: st.one_of(st.just(v), JUNK) if k != "extrinsics" else JUNK
+                for k, v in VALID_CAMERA.items()
+            }
+            | {"typo": JUNK},
+        ),
+        st.sets(st.sampled_from(sorted(VALID_CAMERA)), max_size=3),
+    )
+    def check(changes: dict, dropped: set) -> None:
+        data = {**VALID_CAMERA, **changes}
+        for k in dropped:
+            data.pop(k, None)
+        try:
+            cam = CameraIntrinsics.from_json(json.dumps(data))
+        except FrameError as exc:
+            assert exc.field.startswith("camera"), exc.field
+            outcomes.append("refused")
+            return
+        outcomes.append("accepted")
+        assert "typo" not in data  # unknown keys are refused, to catch typos
+        for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale"):
+            assert getattr(cam, k) == data[k]
+        assert 0 < cam.fx < 1e5 and cam.width >= 1 and np.isfinite([cam.cx, cam.cy]).all()
+        ext = data.get("extrinsics")
+        assert (cam.extrinsics is None) == (ext is None)
+
+    check()
+    assert {"accepted", "refused"} <= set(outcomes), outcomes.count("accepted")
+    assert outcomes.count("accepted") >= 3  # measured: 9-19 of 150 over three runs
 
 
 @settings(max_examples=40, deadline=None)

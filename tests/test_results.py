@@ -64,10 +64,15 @@ def test_to_world_moves_every_pose_and_leaves_the_original_alone(result) -> None
 
 
 def test_grasps_come_best_first_as_four_by_four_arrays(result) -> None:
-    m = result.objects[0].grasp_matrices()
+    obj = result.objects[0]
+    obj.grasps = obj.grasps[::-1]  # worst first, as a user might build or edit a result
+    m = obj.grasp_matrices()
     assert m.shape == (2, 4, 4)
-    np.testing.assert_allclose(m[0], result.objects[0].grasps[0].pose.as_array())
+    np.testing.assert_allclose(m[0], obj.grasps[1].pose.as_array())  # the 0.9 one
+    np.testing.assert_allclose(m[1], obj.grasps[0].pose.as_array())
     np.testing.assert_allclose(m[:, 3], [[0, 0, 0, 1]] * 2)
+    obj.set_world(np.eye(4))
+    np.testing.assert_allclose(obj.grasp_matrices(world=True), m)
 
 
 def test_world_helpers_refuse_what_they_cannot_do(result) -> None:

@@ -142,16 +142,18 @@ class ObjectResult(BaseModel):
         return mesh
 
     def grasp_matrices(self, world: bool = False) -> np.ndarray:
-        """Grasps as an (G, 4, 4) array, best first; ``world``: their ``pose_world``."""
+        """Grasps as an (G, 4, 4) array, best (highest score) first, ties in list order;
+        ``world``: their ``pose_world``."""
+        grasps = sorted(self.grasps, key=lambda g: -g.score)
         if not world:
-            poses = [g.pose for g in self.grasps]
-        elif any(g.pose_world is None for g in self.grasps):
+            poses = [g.pose for g in grasps]
+        elif any(g.pose_world is None for g in grasps):
             raise ValueError(
                 f"object {self.id} has no world poses: send camera extrinsics with the frame, "
                 "or call PredictResult.to_world(camera_to_world)"
             )
         else:
-            poses = [g.pose_world for g in self.grasps if g.pose_world is not None]
+            poses = [g.pose_world for g in grasps if g.pose_world is not None]
         return np.asarray([p.matrix for p in poses], dtype=np.float64).reshape(-1, 4, 4)
 
     def set_world(self, camera_to_world: np.ndarray) -> None:
