@@ -98,13 +98,16 @@ def test_known_instance_is_fitted_back(mug_model, mode: str) -> None:
     up = rot @ np.array([0.0, 0.0, 1.0])
     cloud = sample_surface(mesh, 2000, seed=3) + rng.normal(scale=0.0005, size=(2000, 3))
     fit = ShapeFitter(mug_model, FitConfig(mode=mode)).fit(cloud, up=up)
+    # limits at 2-3x what was measured here (upright / so3): Chamfer 1.26 / 1.44 mm, rotation
+    # 0.16 / 1.59 deg, translation 1.5 / 1.3 mm, scale off by 0.026 / 0.080, observed Chamfer
+    # 1.37 / 1.55 mm (other seeds: rotation up to 2.1 deg, translation up to 5.3 mm)
     assert chamfer_mm(fit.completed, truth) < 3.0
     # the handle breaks the mug's symmetry, so the pose itself must come back
-    assert rotation_error_deg(fit.pose[:3, :3], pose[:3, :3]) < 8.0
-    assert np.linalg.norm(fit.pose[:3, 3] - pose[:3, 3]) < 0.006
+    assert rotation_error_deg(fit.pose[:3, :3], pose[:3, :3]) < (0.5 if mode == "upright" else 4.0)
+    assert np.linalg.norm(fit.pose[:3, 3] - pose[:3, 3]) < 0.0035
     # scale and latent can trade size a little; the shape itself is checked by the Chamfer above
-    np.testing.assert_allclose(fit.scale, 1.0, atol=0.12)
-    assert fit.observed_chamfer_m < 0.002
+    np.testing.assert_allclose(fit.scale, 1.0, atol=0.06 if mode == "upright" else 0.2)
+    assert fit.observed_chamfer_m < 0.003
     assert fit.vertices.shape == (mug_model.num_vertices, 3)
 
 
@@ -208,23 +211,40 @@ def test_a_category_far_behind_its_rivals_stops_early_and_the_winner_is_unchange
         fit_batch([mug], [cloud], up, replace(cfg, race_ratio=1.0), rivals=[0])
 
 
-@pytest.mark.parametrize("mode", ["hemisphere", "upright"])
-def test_up_constrained_modes_keep_the_model_upright(mug_model, mode: str) -> None:
-    rng = np.random.default_rng(5)
-    up = np.array([0.0, -0.6, -0.8])  # a camera looking down at a table: up is -y, -z-ish
-    rot = np.linalg.qr(np.column_stack([np.cross(up, [1, 0, 0]), up, [1, 0, 0]]))[0]
-    mesh = procedural.generate("mug", 10_002)
-    align = np.eye(4)
+def _model_tilt_deg(fit, up: np.ndarray) -> float:
+    model_up_in_cloud = fit.pose[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    return float(np.degrees(np.arccos(np.clip(model_up_in_cloud @ up, -1, 1))))
+
+
+@pytest.mark.parametrize(
+    ("mode", "limit_true", "limit_flipped"),
+    [
+        # measured: tilt 3.8 deg from the true up; 92.7 deg from a flipped one (the starts are
+        # in the upper hemisphere, the descent drifts a few degrees past it); so3: 179.5
+        ("hemisphere", 10.0, 100.0),
+        # measured 1.0 and 8.8 deg; the flipped case is held by the tilt bound itself
+        # (10 deg about x then y: at most 14.1 deg)
+        ("upright", 3.0, 14.2),
+    ],
+)
+def test_up_constrained_modes_keep_the_model_upright(
+    mug_model, mode: str, limit_true: float, limit_flipped: float
+) -> None:
+    """Given the true up, the fit is upright; given the opposite up, the constraint binds and
+    the model is kept (nearly) upright about that one, where an unconstrained fit turns it
+    over (so3: 179.5 deg from the flipped up), so a mode that ignored ``up`` would fail."""
     from warpgrasp.models.shape.rotations import align_vectors
 
+    rng = np.random.default_rng(5)
+    up = np.array([0.0, -0.6, -0.8])  # a camera looking down at a table: up is -y, -z-ish
+    mesh = procedural.generate("mug", 10_002)
+    align = np.eye(4)
     align[:3, :3] = align_vectors([0, 0, 1], up)
     mesh.apply_transform(align)
     cloud = procedural.partial_view(mesh, 1500, rng)
-    fit = fit_shape(mug_model, cloud, up=up, mode=mode)
-    model_up_in_cloud = fit.pose[:3, :3] @ np.array([0.0, 0.0, 1.0])
-    limit = 10.5 if mode == "upright" else 90.0
-    assert np.degrees(np.arccos(np.clip(model_up_in_cloud @ up, -1, 1))) < limit
-    del rot
+    assert _model_tilt_deg(fit_shape(mug_model, cloud, up=up, mode=mode), up) < limit_true
+    flipped = fit_shape(mug_model, cloud, up=-up, mode=mode)
+    assert _model_tilt_deg(flipped, -up) < limit_flipped
 
 
 @pytest.mark.parametrize(
