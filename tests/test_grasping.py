@@ -48,6 +48,28 @@ def test_kabsch_recovers_a_known_transform() -> None:
         kabsch(pts[:2], moved[:2])
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_kabsch_never_returns_a_reflection_and_matches_scipy(seed: int) -> None:
+    """Target = a mirror image of the source (plus noise), where the plain SVD answer is a
+    reflection: Kabsch must return the best proper rotation, which is what scipy's
+    ``Rotation.align_vectors`` (the reference) finds, weights included."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    src = rng.normal(size=(40, 3)) * [0.1, 0.05, 0.02]
+    mirror = np.diag([1.0, 1.0, -1.0]) @ random_rotations(1, rng)[0]
+    dst = src @ mirror.T + rng.normal(scale=1e-3, size=src.shape) + [0.2, 0.0, 0.5]
+    w = rng.uniform(0.5, 2.0, len(src))
+    t = kabsch(src, dst, w)
+    r = t[:3, :3]
+    assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+    cs, cd = w @ src / w.sum(), w @ dst / w.sum()
+    ref, _ = Rotation.align_vectors(dst - cd, src - cs, weights=w)
+    np.testing.assert_allclose(r, ref.as_matrix(), atol=1e-6)
+    np.testing.assert_allclose(t[:3, 3], cd - r @ cs, atol=1e-9)
+
+
 def test_gripper_json_round_trip_and_errors() -> None:
     g = Gripper.from_json(ROBOTIQ_2F85.to_json())
     assert g == ROBOTIQ_2F85
@@ -155,6 +177,28 @@ def test_stage_filters_collisions_and_ranks() -> None:
     for g in blocked:
         assert colliding_points(g.pose, ROBOTIQ_2F85, g.width_m, wall) <= 3
     assert {"straddle", "fit", "clearance"} <= set(free[0].parts)
+
+
+def test_a_grasp_whose_way_in_is_blocked_is_dropped_though_its_final_pose_is_clear() -> None:
+    """Points where the palm passes 10 cm before the grasp (a shelf, another object's top)
+    and nowhere near the gripper at the grasp itself: only the approach-path check can see
+    them, and it must drop that grasp."""
+    model = load_model("cup")
+    _, pts = _table_scene_object("cup")
+    up = np.array([0.0, 0.0, 1.0])
+    fit = fit_shape(model, pts, up=up, mode="upright")
+    obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "cup", fit)
+    stage = GraspStage({"cup": load_bundled("cup")})
+    free = stage.grasps(obj, np.zeros((0, 3)), up, 0.0)
+    best = free[0]
+    palm = ROBOTIQ_2F85.boxes(best.width_m)["palm"]
+    backed = palm.centre - [0.0, 0.0, stage.config.approach_m[-1]]  # in the grasp frame
+    cluster = backed + np.random.default_rng(0).uniform(-0.005, 0.005, (60, 3))
+    obstacle = cluster @ best.pose[:3, :3].T + best.pose[:3, 3]
+    assert colliding_points(best.pose, ROBOTIQ_2F85, best.width_m, obstacle) == 0
+    kept = stage.grasps(obj, obstacle, up, 0.0)
+    assert kept, "grasps from other directions remain"
+    assert not any(np.allclose(g.pose, best.pose, atol=1e-9) for g in kept)
 
 
 def test_fallback_gives_antipodal_grasps_on_a_box_cloud() -> None:
