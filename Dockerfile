@@ -1,7 +1,7 @@
 # warpgrasp service image. CPU by default; for CUDA:
 #   docker build --build-arg BASE=nvidia/cuda:12.4.1-cudnn-runtime-ubuntu22.04 .
 # Not built on the project's own machines (they run no Docker engine); kept in step with the
-# Makefile: same Debian package, same torch pin, same `pip install .`.
+# Makefile: same Debian package, same torch pin, the package with its sam and hf extras.
 ARG BASE=python:3.11-slim-bookworm
 FROM ${BASE}
 
@@ -20,7 +20,7 @@ COPY warpgrasp ./warpgrasp
 RUN python3 -m venv /opt/venv \
  && /opt/venv/bin/pip install --upgrade pip \
  && /opt/venv/bin/pip install ${TORCH_SPEC} \
- && /opt/venv/bin/pip install .
+ && /opt/venv/bin/pip install '.[sam,hf]'
 ENV PATH=/opt/venv/bin:$PATH
 
 RUN useradd --create-home --uid 10001 warpgrasp

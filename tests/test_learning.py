@@ -82,3 +82,21 @@ def test_learning_rejects_too_few_meshes_or_components() -> None:
         learn_shape_model(meshes, "cup", FAST)
     with pytest.raises(ValueError, match="at least 2"):
         learn_shape_model(meshes[:1], "cup", FAST)
+
+
+@pytest.mark.parametrize("shape", [(12, 300), (5, 40), (30, 6)])
+def test_principal_components_are_what_scikit_learn_finds(shape) -> None:
+    """The reference: scikit-learn's exact PCA (a dev dependency only)."""
+    sklearn = pytest.importorskip("sklearn.decomposition", reason="part of the dev extra")
+    from warpgrasp.models.shape.learning import principal_components
+
+    rng = np.random.default_rng(shape[0])
+    x = rng.normal(size=shape) * np.linspace(3.0, 0.1, shape[1]) + rng.normal(size=shape[1])
+    n = min(shape) - 1
+    ref = sklearn.PCA(n_components=n, svd_solver="full").fit(x)
+    mean, comps, var = principal_components(x, n)
+    np.testing.assert_allclose(mean, ref.mean_, atol=1e-12)
+    np.testing.assert_allclose(var, ref.explained_variance_, rtol=1e-10)
+    np.testing.assert_allclose(comps, ref.components_, atol=1e-9)
+    with pytest.raises(ValueError, match="principal_components"):
+        principal_components(x, min(shape) + 1)

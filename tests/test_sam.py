@@ -80,3 +80,24 @@ def test_pickled_code_in_a_checkpoint_is_refused(tmp_path: Path) -> None:
     torch.save({"x": Path("/etc/passwd")}, evil)  # an arbitrary object, not tensors
     with pytest.raises(SamCheckpointError, match="not a readable"):
         load_sam(evil)
+
+
+def test_without_segment_anything_the_sam_backend_says_how_to_install_it(
+    monkeypatch, tmp_path: Path
+) -> None:
+    """segment-anything is an extra: asking for SAM without it names the extra, at start-up
+    (check_backends) and when the segmenter is built; the default pipeline never needs it."""
+    from warpgrasp.models.detectors.base import MissingBackendError
+    from warpgrasp.models.segmenters.sam import SamSegmenter
+    from warpgrasp.pipelines.factory import check_backends
+    from warpgrasp.settings import Settings
+
+    for name in ("segment_anything", "segment_anything.modeling"):
+        monkeypatch.setitem(__import__("sys").modules, name, None)  # import fails
+    ckpt = tmp_path / "sam.pth"
+    ckpt.write_bytes(b"")
+    with pytest.raises(MissingBackendError, match=r"pip install 'warpgrasp\[sam\]'"):
+        check_backends(Settings(segmenter="sam", sam_checkpoint=ckpt))
+    with pytest.raises(MissingBackendError, match=r"warpgrasp\[sam\]"):
+        SamSegmenter(ckpt)
+    check_backends(Settings())  # the embedded default: nothing to import

@@ -419,12 +419,15 @@ def cmd_view(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from .models.detectors.base import MissingBackendError
+    from .pipelines.factory import check_backends
     from .service.app import create_app
     from .service.settings import Settings, SettingsError
 
     try:
         settings = Settings.from_env()
-    except SettingsError as exc:
+        check_backends(settings)
+    except (SettingsError, MissingBackendError) as exc:
         raise CLIError(str(exc)) from None
     uvicorn.run(
         create_app(settings),

@@ -10,6 +10,24 @@ from .perception import Perception
 from .predict import Pipeline
 
 
+def check_backends(settings: Settings) -> None:
+    """Import the libraries the configured backends need, before anything is loaded: a missing
+    one is a MissingBackendError saying how to install it (at start-up, not in a traceback
+    from the first request or from the service's loading)."""
+    if settings.detector == "detic":
+        from ..models.detectors.detic import import_detectron2
+
+        import_detectron2()
+    elif settings.detector == "grounding-dino":
+        from ..models.detectors.grounding_dino import _import_transformers
+
+        _import_transformers()
+    if settings.segmenter == "sam":
+        from ..models.segmenters.sam import import_segment_anything
+
+        import_segment_anything()
+
+
 def build_pipeline(
     settings: Settings, shape_models: dict[str, Any], device: str = "cpu"
 ) -> Pipeline:

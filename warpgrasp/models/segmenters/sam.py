@@ -93,19 +93,32 @@ def infer_architecture(state: dict[str, torch.Tensor]) -> SamArchitecture:
         raise SamCheckpointError(f"not a Segment Anything state dict (missing {exc})") from None
 
 
+INSTALL_HINT = (
+    "the SAM segmenter needs segment-anything and torchvision: pip install 'warpgrasp[sam]' "
+    "(with the torchvision build that matches your torch)"
+)
+
+
+def import_segment_anything():  # type: ignore[no-untyped-def]
+    """segment-anything, imported only when SAM is asked for; a clear error when it is absent
+    (it is an extra: the embedded default does not need it)."""
+    try:
+        import segment_anything
+        import segment_anything.modeling
+    except ImportError as exc:
+        from ..detectors.base import MissingBackendError
+
+        raise MissingBackendError(f"{INSTALL_HINT} ({exc})") from None
+    return segment_anything
+
+
 def build_sam(arch: SamArchitecture) -> torch.nn.Module:
     """An untrained SAM of the given dimensions, from segment-anything's modelling classes."""
-    from segment_anything.modeling import (
-        ImageEncoderViT,
-        MaskDecoder,
-        PromptEncoder,
-        Sam,
-        TwoWayTransformer,
-    )
+    m = import_segment_anything().modeling
 
     emb = arch.img_size // arch.patch_size
-    return Sam(
-        image_encoder=ImageEncoderViT(
+    return m.Sam(
+        image_encoder=m.ImageEncoderViT(
             depth=arch.depth,
             embed_dim=arch.embed_dim,
             img_size=arch.img_size,
@@ -119,15 +132,15 @@ def build_sam(arch: SamArchitecture) -> torch.nn.Module:
             window_size=arch.window_size,
             out_chans=arch.prompt_dim,
         ),
-        prompt_encoder=PromptEncoder(
+        prompt_encoder=m.PromptEncoder(
             embed_dim=arch.prompt_dim,
             image_embedding_size=(emb, emb),
             input_image_size=(arch.img_size, arch.img_size),
             mask_in_chans=arch.mask_in_chans,
         ),
-        mask_decoder=MaskDecoder(
+        mask_decoder=m.MaskDecoder(
             num_multimask_outputs=3,
-            transformer=TwoWayTransformer(
+            transformer=m.TwoWayTransformer(
                 depth=arch.decoder_depth,
                 embedding_dim=arch.prompt_dim,
                 mlp_dim=arch.decoder_mlp_dim,
@@ -180,10 +193,9 @@ class SamSegmenter:
     name = "sam"
 
     def __init__(self, checkpoint: str | Path, model_type: str | None = None, device: str = "cpu"):
-        from segment_anything import SamPredictor
-
+        sam = import_segment_anything()
         self.model = load_sam(checkpoint, model_type, device)
-        self.predictor = SamPredictor(self.model)
+        self.predictor = sam.SamPredictor(self.model)
         self.device = device
 
     @torch.no_grad()

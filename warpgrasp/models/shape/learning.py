@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-from sklearn.decomposition import PCA
 
 from .cpd import CPDSource, register_nonrigid
 from .model import ShapeModel, file_sha256
@@ -91,6 +90,22 @@ def load_meshes(
             raise ValueError(f"centre must be 'bbox' or 'none', got {centre!r}")
         meshes.append(loaded)
     return meshes, paths
+
+
+def principal_components(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA of the rows of ``x`` (K, D): the mean (D,), the first ``n`` components (n, D) and
+    their variances (n,). An exact SVD, each component's sign fixed so that its largest entry
+    is positive: what scikit-learn's ``PCA(svd_solver="full")`` returns (checked against it in
+    the tests), without a dependency that served this one call."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or not 1 <= n <= min(x.shape):
+        raise ValueError(f"principal_components: need 1 <= n <= min{x.shape}, got n={n}")
+    mean = x.mean(0)
+    _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
+    largest = np.abs(vt).argmax(1)
+    vt = vt * np.sign(vt[np.arange(len(vt)), largest])[:, None]
+    variance = s**2 / max(len(x) - 1, 1)
+    return mean, vt[:n], variance[:n]
 
 
 def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> np.ndarray:
@@ -205,8 +220,9 @@ def learn_shape_model(
             displacements[i] = fit.displacement_at(canon).ravel()
         if progress:
             progress(i + 1, k, "warping canonical to instances (CPD)")
-    pca = PCA(n_components=config.num_components, svd_solver="full", random_state=config.seed)
-    pca.fit(displacements)
+    pca_mean, pca_components, pca_variance = principal_components(
+        displacements, config.num_components
+    )
     meta = {
         "category": category,
         "units": "m",
@@ -224,8 +240,8 @@ def learn_shape_model(
         canonical_points=canon,
         num_vertices=len(canon_mesh.vertices),
         faces=np.asarray(canon_mesh.faces, dtype=np.int64),
-        pca_mean=pca.mean_,
-        pca_components=pca.components_,
-        explained_variance=pca.explained_variance_,
+        pca_mean=pca_mean,
+        pca_components=pca_components,
+        explained_variance=pca_variance,
         metadata=meta,
     )

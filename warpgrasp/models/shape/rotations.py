@@ -6,6 +6,7 @@ import itertools
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 
 def gram_schmidt(r6: torch.Tensor) -> torch.Tensor:
@@ -18,7 +19,9 @@ def gram_schmidt(r6: torch.Tensor) -> torch.Tensor:
 
 
 def octahedral_group() -> np.ndarray:
-    """The 24 proper rotations that map the coordinate axes onto themselves: (24, 3, 3)."""
+    """The 24 proper rotations that map the coordinate axes onto themselves: (24, 3, 3). Built
+    here rather than by scipy's ``Rotation.create_group("O")``: the so3 fit starts from them in
+    this order, and scipy's order differs."""
     mats = []
     for perm in itertools.permutations(range(3)):
         for signs in itertools.product((1.0, -1.0), repeat=3):
@@ -30,25 +33,20 @@ def octahedral_group() -> np.ndarray:
 
 
 def axis_angle(axis: np.ndarray | list[float] | tuple[float, ...], angle: float) -> np.ndarray:
-    """Rotation matrix about a unit ``axis`` by ``angle`` radians (Rodrigues)."""
+    """Rotation matrix about ``axis`` (normalised here) by ``angle`` radians: (3, 3)."""
     axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
 
 
 def align_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A rotation R with R @ a ∥ b, for unit-able 3-vectors a, b (the shortest such rotation)."""
+    """The shortest rotation R with R @ a ∥ b, for non-zero 3-vectors a, b: (3, 3). Opposite
+    vectors turn by 180° about the axis perpendicular to ``a`` nearest its smallest component."""
     a = np.asarray(a, float) / np.linalg.norm(a)
     b = np.asarray(b, float) / np.linalg.norm(b)
-    v = np.cross(a, b)
-    c = float(a @ b)
-    if np.linalg.norm(v) < 1e-9:
-        if c > 0:
-            return np.eye(3)
+    if np.linalg.norm(np.cross(a, b)) < 1e-9 and a @ b < 0:  # scipy's choice of axis differs
         perp = np.eye(3)[np.argmin(np.abs(a))]
         return axis_angle(np.cross(a, perp), np.pi)
-    return axis_angle(v, np.arctan2(np.linalg.norm(v), c))
+    return Rotation.align_vectors(b[None], a[None])[0].as_matrix()
 
 
 def principal_frame(points: np.ndarray) -> np.ndarray:
@@ -62,29 +60,12 @@ def principal_frame(points: np.ndarray) -> np.ndarray:
 
 
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
-    """n rotations uniform on SO(3) (from unit quaternions): (n, 3, 3)."""
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - z * w),
-            2 * (x * z + y * w),
-            2 * (x * y + z * w),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - x * w),
-            2 * (x * z - y * w),
-            2 * (y * z + x * w),
-            1 - 2 * (x * x + y * y),
-        ],
-        axis=1,
-    ).reshape(n, 3, 3)
+    """n rotations uniform on SO(3), from normally drawn quaternions [x, y, z, w]: (n, 3, 3).
+    The draw order is part of the contract: fits seeded alike start alike."""
+    return Rotation.from_quat(rng.normal(size=(n, 4))).as_matrix().reshape(n, 3, 3)
 
 
 def matrix_to_quaternion_xyzw(r: np.ndarray) -> np.ndarray:
     """A rotation matrix (3, 3) as a unit quaternion [x, y, z, w] with w >= 0."""
-    from scipy.spatial.transform import Rotation
-
     q = Rotation.from_matrix(np.asarray(r, dtype=np.float64)).as_quat()
     return q if q[3] >= 0 else -q
