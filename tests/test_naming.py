@@ -62,7 +62,7 @@ def object_of_size(height: float, width: float, label: str = "unknown") -> Objec
     rng = np.random.default_rng(0)
     pts = rng.uniform([-width / 2, -width / 2, 0.0], [width / 2, width / 2, height], (400, 3))
     pts[0, 2], pts[1, 2] = height, 0.0
-    return ObjectCloud(pts + [0.0, 0.0, 0.0], np.zeros((4, 4), bool), (0, 0, 1, 1), label)
+    return ObjectCloud(pts, np.zeros((4, 4), bool), (0, 0, 1, 1), label)
 
 
 def run(stage, monkeypatch, script, objects, classes=None):
