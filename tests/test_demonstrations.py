@@ -13,6 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
+from warpgrasp.clients import Client
 from warpgrasp.frames import encode_png
 from warpgrasp.models.shape.learning import sample_surface
 from warpgrasp.models.zoo.demos import demo_poses
@@ -223,6 +224,22 @@ def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli
         after = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
         same = [o for o in after["objects"] if o["box_xyxy"] == mine["box_xyxy"]]
         assert same and same[0]["grasps"][0]["source"] == "from_predict"
+        # the SDK takes the result's Pose model itself, and lists and deletes by name
+        with Client(url, timeout=120) as client:
+            res = client.predict(scene.frame, include_mesh=False)
+            obj = next(o for o in res.objects if o.box_xyxy == mine["box_xyxy"])
+            added = client.add_demonstration(
+                scene.frame,
+                category="mug",
+                gripper_pose=obj.grasps[0].pose,
+                name="sdk_from_predict",
+                box=box,
+            )
+            assert added["name"] == "sdk_from_predict" and added["category"] == "mug"
+            names = {d["name"] for d in client.demonstrations()}
+            assert names == {"from_predict", "sdk_from_predict"}
+            client.delete_demonstration("sdk_from_predict")
+            assert {d["name"] for d in client.demonstrations()} == {"from_predict"}
     frame_dir = scene.frame.save(tmp_path / "frame")
     (tmp_path / "pose.json").write_text(json.dumps(grasp_pose))
     out = demo_add(

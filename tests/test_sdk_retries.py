@@ -136,3 +136,48 @@ def test_retries_are_bounded_and_back_off_exponentially(monkeypatch) -> None:
     # 0.1 * 2^k, with up to 25% jitter
     for k, s in enumerate(slept):
         assert 0.1 * 2**k <= s <= 0.1 * 2**k * 1.25
+
+
+def test_add_demonstration_takes_every_pose_form_and_refuses_a_bad_one_before_sending() -> None:
+    import json
+
+    from warpgrasp.frames import FrameError
+    from warpgrasp.results import Pose
+
+    m = np.eye(4)
+    m[:3, 3] = [0.1, -0.2, 0.5]
+    pose = Pose.from_matrix(m)
+    forms = [m, m.tolist(), pose, pose.model_dump(), {"matrix": m.tolist()}]
+    forms.append({"position": pose.position, "quaternion_xyzw": pose.quaternion_xyzw})
+    for given in forms:
+        script = Script((201, {}, {"name": "d"}))
+        with sync_client(script) as c:
+            got = c.add_demonstration(
+                COLOR, DEPTH, CAMERA, category="mug", gripper_pose=given, name="d", box=[1, 2, 5, 6]
+            )
+        assert got == {"name": "d"}
+        (sent,) = script.calls
+        body = sent.read().decode("latin-1")
+        sent_pose = json.loads(
+            body.split('name="gripper_pose"')[1].split("\r\n\r\n")[1].split("\r\n")[0]
+        )
+        np.testing.assert_allclose(sent_pose, m, atol=1e-12)
+        assert 'name="box"' in body and "[1.0, 2.0, 5.0, 6.0]" in body
+    for bad in ({}, "[[1]]", np.eye(3), {"matrix": np.eye(4).tolist(), "colour": 1}):
+        script = Script()
+        with sync_client(script) as c, pytest.raises(FrameError) as info:
+            c.add_demonstration(COLOR, DEPTH, CAMERA, category="mug", gripper_pose=bad, name="d")
+        assert info.value.field.startswith("gripper_pose") and script.calls == []
+
+
+def test_listing_and_deleting_demonstrations_quote_the_name() -> None:
+    script = Script((200, {}, {"demonstrations": [{"name": "a b/c"}]}), (200, {}, {}))
+    with sync_client(script) as c:
+        assert c.demonstrations() == [{"name": "a b/c"}]
+        c.delete_demonstration("a b/c")
+    assert script.calls[1].method == "DELETE"
+    assert script.calls[1].url.raw_path == b"/v1/demonstrations/a%20b%2Fc"
+    gone = Script((404, {}, {"detail": "no demonstration named 'x'", "field": "name"}))
+    with pytest.raises(WarpgraspError) as info:
+        run_async(gone, lambda c: c.delete_demonstration("x"))
+    assert info.value.status == 404 and info.value.field == "name"

@@ -11,11 +11,12 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import numpy as np
 
-from ..frames import CameraIntrinsics, RGBDFrame, encode_png
+from ..frames import CameraIntrinsics, RGBDFrame, encode_png, parse_pose
 from ..results import PredictOptions, PredictResult
 
 ImageLike = Any  # numpy array, PIL image, path, or encoded bytes
@@ -120,6 +121,38 @@ class _Core:
             },
         }
 
+    def demonstration_request(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None,
+        camera: Any,
+        category: str,
+        gripper_pose: Any,
+        name: str,
+        box: Any = None,
+        pixel: Any = None,
+        frame_of_pose: str = "camera",
+        gripper: str = "robotiq_2f85",
+    ) -> dict[str, Any]:
+        """The POST /v1/demonstrations form. ``gripper_pose``: what the server takes (a 4x4
+        matrix, a result's ``Pose`` or its dict), parsed here by the same parser, so a bad one
+        fails before the upload (FrameError naming gripper_pose)."""
+        req = self.predict_request(color, depth, camera, {})
+        pose = parse_pose(gripper_pose, "gripper_pose")
+        req["data"] = {
+            "camera": req["data"]["camera"],
+            "category": category,
+            "gripper_pose": json.dumps(pose.tolist()),
+            "name": name,
+            "frame_of_pose": frame_of_pose,
+            "gripper": gripper,
+        }
+        if box is not None:
+            req["data"]["box"] = json.dumps([float(v) for v in box])
+        if pixel is not None:
+            req["data"]["pixel"] = json.dumps([int(v) for v in pixel])
+        return req
+
     def delay(self, attempt: int, response: httpx.Response | None) -> float | None:
         """Seconds to wait before retry number ``attempt`` (0-based), or None: do not retry."""
         if attempt >= self.max_retries:
@@ -220,6 +253,35 @@ class Client:
     def models(self) -> dict[str, Any]:
         return self._send("GET", "/v1/models")
 
+    def add_demonstration(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        *,
+        category: str,
+        gripper_pose: Any,
+        name: str,
+        box: Any = None,
+        pixel: Any = None,
+        frame_of_pose: str = "camera",
+        gripper: str = "robotiq_2f85",
+    ) -> dict[str, Any]:
+        """Record a one-shot grasp demonstration (POST /v1/demonstrations): the gripper pose
+        at grasp time on the object in ``box`` / at ``pixel``; a grasp's ``pose`` from a
+        result goes in as it is. Returns the recorded demonstration."""
+        req = self._core.demonstration_request(
+            color, depth, camera, category, gripper_pose, name, box, pixel, frame_of_pose, gripper
+        )
+        return self._send("POST", "/v1/demonstrations", **req)
+
+    def demonstrations(self) -> list[dict[str, Any]]:
+        """The user's demonstrations on the server."""
+        return list(self._send("GET", "/v1/demonstrations")["demonstrations"])
+
+    def delete_demonstration(self, name: str) -> None:
+        self._send("DELETE", f"/v1/demonstrations/{quote(name, safe='')}")
+
     def health(self) -> bool:
         try:
             return self._http.get("/healthz").status_code == 200
@@ -284,6 +346,31 @@ class AsyncClient:
 
     async def models(self) -> dict[str, Any]:
         return await self._send("GET", "/v1/models")
+
+    async def add_demonstration(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        *,
+        category: str,
+        gripper_pose: Any,
+        name: str,
+        box: Any = None,
+        pixel: Any = None,
+        frame_of_pose: str = "camera",
+        gripper: str = "robotiq_2f85",
+    ) -> dict[str, Any]:
+        req = self._core.demonstration_request(
+            color, depth, camera, category, gripper_pose, name, box, pixel, frame_of_pose, gripper
+        )
+        return await self._send("POST", "/v1/demonstrations", **req)
+
+    async def demonstrations(self) -> list[dict[str, Any]]:
+        return list((await self._send("GET", "/v1/demonstrations"))["demonstrations"])
+
+    async def delete_demonstration(self, name: str) -> None:
+        await self._send("DELETE", f"/v1/demonstrations/{quote(name, safe='')}")
 
     async def aclose(self) -> None:
         await self._http.aclose()
