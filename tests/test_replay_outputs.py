@@ -75,13 +75,15 @@ def test_a_failing_frame_is_recorded_and_the_others_complete(tmp_path) -> None:
     for k, value in enumerate([10, 99, 12]):
         save_frame(inp / f"f{k}", value)
     out = tmp_path / "out"
-    summary = Replay(inp, out, [stub_predict], ReplayConfig(meshes="glb", views=False)).run()
+    summary = Replay(inp, out, [stub_predict], ReplayConfig(meshes="glb")).run()
     assert (summary.ok, summary.errors, summary.complete) == (2, 1, True)
+    index = (out / "index.html").read_text()
+    assert "this frame fails" in index and index.count('class="tile"') == 2  # 2 ok tiles
     got = {json.loads(t)["frame_id"]: json.loads(t) for t in (out / "results.jsonl").open()}
     assert got["f1"]["status"] == "error" and "this frame fails" in got["f1"]["error"]
     assert got["f1"]["result"] is None
     assert got["f0"]["status"] == got["f2"]["status"] == "ok"
-    assert not (out / "meshes" / "f1").exists()
+    assert not (out / "meshes" / "f1").exists() and not (out / "views" / "f1.html").exists()
 
 
 @pytest.mark.parametrize("frame_id", ["", ".", "..", ".hidden", "CON", "a" * 101])

@@ -9,6 +9,7 @@ import json
 import re
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -165,6 +166,44 @@ def test_bad_demonstrations_are_a_named_422(override, field) -> None:
         r = client.post("/v1/demonstrations", **demo_form(**override))
     assert r.status_code == 422, (override, r.status_code, r.text)
     assert r.json()["field"] == field
+
+
+def demonstration(name: str, **metadata) -> Any:
+    from warpgrasp.models.grasping.demonstration import Demonstration
+
+    return Demonstration(
+        name=name,
+        category="mug",
+        gripper="robotiq_2f85",
+        grasp_in_object=np.eye(4),
+        points_gripper=np.zeros((3, 3)),
+        canonical_indices=np.arange(3),
+        width_m=0.05,
+        latent=np.zeros(2),
+        scale=np.ones(3),
+        metadata=metadata,
+    )
+
+
+def test_no_infinity_reaches_a_demonstration_answer(tmp_path, monkeypatch) -> None:
+    """A recorded demonstration whose metadata holds a non-finite number (a self-check that
+    failed, as files written before it was recorded as None do) answers 201 with null, not a
+    500 after the file is saved; the listing says null too."""
+    import warpgrasp.pipelines.demonstrations as demos_module
+
+    bad = {"self_error_mm": float("inf"), "source": "user", "extra": [1.0, float("nan")]}
+    demonstration("old", **bad).save(tmp_path / "old.npz")
+    monkeypatch.setattr(
+        demos_module, "record_demonstration", lambda *a, **k: demonstration("new", **bad)
+    )
+    with stub_service(demonstrations_dir=tmp_path) as (client, stub):
+        assert [d.name for d in stub.user_demos] == ["old"]
+        posted = client.post("/v1/demonstrations", **demo_form(name="new"))
+        listed = client.get("/v1/demonstrations")
+    assert posted.status_code == 201, posted.text
+    assert posted.json()["self_error_mm"] is None and posted.json()["extra"] == [1.0, None]
+    assert listed.status_code == 200
+    assert [d["self_error_mm"] for d in listed.json()["demonstrations"]] == [None, None]
 
 
 def test_deleting_demonstrations_by_name() -> None:

@@ -129,6 +129,19 @@ async def _decode_frame(color: bytes, depth: bytes, camera: CameraIntrinsics) ->
     )
 
 
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float as None: JSON has no infinity or NaN, and a
+    JSONResponse holding one fails (a demonstration file written before self_error_mm was
+    recorded as None holds ``Infinity``)."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
 def _error(
     status: int, detail: str, field: str | None = None, headers: dict[str, str] | None = None
 ) -> JSONResponse:
@@ -417,14 +430,16 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         return HTMLResponse(page)
 
     def _demo_json(d: Any) -> dict[str, Any]:
-        return {
-            "name": d.name,
-            "category": d.category,
-            "gripper": d.gripper,
-            "width_m": d.width_m,
-            "held_points": len(d.canonical_indices),
-            **{k: v for k, v in d.metadata.items() if k != "name"},
-        }
+        return _finite(
+            {
+                "name": d.name,
+                "category": d.category,
+                "gripper": d.gripper,
+                "width_m": d.width_m,
+                "held_points": len(d.canonical_indices),
+                **{k: v for k, v in d.metadata.items() if k != "name"},
+            }
+        )
 
     @app.get("/v1/demonstrations", tags=["demonstrations"])
     def list_demonstrations() -> dict[str, Any]:
