@@ -59,8 +59,9 @@ format: install
 typecheck: install
 	$(VENV)/bin/mypy
 
+# with coverage of warpgrasp/ (servers and CLI subprocesses included): below 85% fails
 unit: install test-deps
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest --cov=warpgrasp --cov-report=term --cov-fail-under=85
 
 # The fast tier: fakes at the seams (stub pipeline behind the real app, scripted transports),
 # no servers or subprocesses, under a minute. `make test` runs it and the end-to-end tier.
