@@ -12,7 +12,12 @@ import pytest
 from warpgrasp.frames import CameraIntrinsics, RGBDFrame
 from warpgrasp.pipelines.segmentation import segment_clutter
 from warpgrasp.pipelines.segmentation.boundaries import concave_bend, depth_steps
-from warpgrasp.pipelines.segmentation.merging import MergeConfig, adjacency, merge_parts
+from warpgrasp.pipelines.segmentation.merging import (
+    MergeConfig,
+    adjacency,
+    merge_parts,
+    within_round,
+)
 from warpgrasp.pipelines.segmentation.metrics import (
     label_image,
     score_points,
@@ -240,9 +245,25 @@ def test_a_wall_or_a_few_readings_give_no_objects() -> None:
 
 @pytest.mark.shared_data
 @pytest.mark.slow
+def test_a_round_wholes_circle_holds_its_inside_and_nothing_else_is_round() -> None:
+    """A cup's outside seen from the front is an arc of its rim; its inside, seen over the
+    rim, lies behind the arc: out of the arc's hull, inside its circle."""
+    rng = np.random.default_rng(0)
+    t = rng.uniform(np.pi * 1.1, np.pi * 1.9, 400)  # the front arc of a 4 cm rim
+    arc = 0.04 * np.column_stack([np.cos(t), np.sin(t)]) + [0.3, 0.5]
+    arc += rng.normal(scale=0.001, size=arc.shape)
+    inside = rng.uniform(-0.02, 0.02, (200, 2)) + [0.3, 0.51]  # behind the arc, inside
+    beside = inside + [0.09, 0.0]
+    assert within_round(inside, arc, 0.005, 0.15) == 1.0
+    assert within_round(beside, arc, 0.005, 0.15) == 0.0
+    line = np.column_stack([np.linspace(0, 0.2, 100), np.full(100, 0.5)])  # a box's face
+    assert within_round(inside, line, 0.005, 0.15) == 0.0
+    assert within_round(inside * 10, arc * 10, 0.005, 0.15) == 0.0  # a 40 cm "cup": no
+
+
 def test_real_annotated_frames(shared_data: Path) -> None:
     ann = json.loads((shared_data / "annotations.json").read_text())
-    alone = objects = 0
+    alone = objects = spurious = 0
     for name, objs in ann.items():
         if name.startswith("_"):
             continue
@@ -251,11 +272,15 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         s = score_points(masks, [tuple(o["xy"]) for o in objs])
         alone += s.alone
         objects += s.objects
+        spurious += s.spurious
+        if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
+            assert s.spurious == 0, s.spurious
         for j, o in enumerate(objs):
             if "bowl" in o["ok"]:  # a bowl's middle pixel is inside its own mask
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 34, alone  # measured 36 of 43 (the tabletop segmenter: 22)
+    assert spurious <= 14, spurious  # measured 12 over the six frames (13 before round wholes)
 
 
 @pytest.mark.shared_data

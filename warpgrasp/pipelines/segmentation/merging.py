@@ -34,11 +34,13 @@ class MergeConfig:
     # a part within its whole's footprint on the table (this share of its points, the
     # footprint grown by the margin) and its height range (its low tenth below the whole's
     # upper quarter, its top at most rise_m over the whole's), of a colour not far from it,
-    # joins as well: a cup's inside, a mug's rim, the lower half of a brick cut by a crease
+    # joins as well: a cup's inside, a mug's rim, the lower half of a brick cut by a crease;
+    # for a round whole, its circle stands in for its footprint (see within_round)
     footprint_share: float = 0.8
     footprint_margin_m: float = 0.005
     within_colour_distance: float = 0.1
     rise_m: float = 0.01
+    max_round_radius_m: float = 0.15  # a round whole (a cup, a bowl) is at most this wide
     base_height_m: float = 0.02  # a region with pixels this low over the table stands there
     min_base_px: int = 10
 
@@ -123,6 +125,27 @@ def within_footprint(part_xy: np.ndarray, whole_xy: np.ndarray, margin: float) -
     return float((Delaunay(grown).find_simplex(part_xy) >= 0).mean())
 
 
+def within_round(
+    part_xy: np.ndarray, whole_xy: np.ndarray, margin: float, max_radius: float
+) -> float:
+    """The share of ``part_xy`` (P, 2) inside the circle that ``whole_xy`` (W, 2) lies on, when
+    it lies on one (a least-squares circle, at most ``max_radius``, the points' median distance
+    from it under a quarter of the radius); 0 otherwise. What a round container's outside
+    shows of it is an arc of its rim, not its footprint: its inside, seen over the front rim,
+    lies behind that arc, out of the arc's hull but inside its circle."""
+    x, y = whole_xy[:, 0], whole_xy[:, 1]
+    a = np.column_stack([x, y, np.ones_like(x)])
+    (c0, c1, c2), *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    cx, cy = c0 / 2.0, c1 / 2.0
+    r2 = c2 + cx * cx + cy * cy
+    if not 0.0 < r2 <= max_radius**2:
+        return 0.0
+    r = float(np.sqrt(r2))
+    if np.median(np.abs(np.hypot(x - cx, y - cy) - r)) > 0.25 * r:
+        return 0.0
+    return float((np.hypot(part_xy[:, 0] - cx, part_xy[:, 1] - cy) <= r + margin).mean())
+
+
 def _lies_within(
     part: int,
     whole: int,
@@ -138,12 +161,16 @@ def _lies_within(
         return False
     lo_p, hi_p = np.percentile(heights[part], [10, 90])
     lo_w, hi_w = np.percentile(heights[whole], [75, 95])
-    if lo_p >= lo_w:
-        return False  # it stands on top of the whole: another object (a can on a tin)
     if hi_p > hi_w + config.rise_m:
         return False  # it rises out of the whole: another object (a shaker in a bowl)
-    inside = within_footprint(planar[part], planar[whole], config.footprint_margin_m)
-    return inside >= config.footprint_share
+    share, margin = config.footprint_share, config.footprint_margin_m
+    # high and within a round whole's circle, not rising out of it: the top of its inside,
+    # seen over the front rim (a mug's inner wall), not something resting on it
+    if within_round(planar[part], planar[whole], margin, config.max_round_radius_m) >= share:
+        return True
+    if lo_p >= lo_w:
+        return False  # it stands on top of the whole: another object (an eraser on a box)
+    return within_footprint(planar[part], planar[whole], margin) >= share
 
 
 def merge_parts(
