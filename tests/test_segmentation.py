@@ -250,10 +250,10 @@ def test_a_round_wholes_circle_holds_its_inside_and_nothing_else_is_round() -> N
     rim, lies behind the arc: out of the arc's hull, inside its circle."""
     rng = np.random.default_rng(0)
     t = rng.uniform(np.pi * 1.1, np.pi * 1.9, 400)  # the front arc of a 4 cm rim
-    arc = 0.04 * np.column_stack([np.cos(t), np.sin(t)]) + [0.3, 0.5]
+    arc = 0.04 * np.column_stack([np.cos(t), np.sin(t)]) + np.array([0.3, 0.5])
     arc += rng.normal(scale=0.001, size=arc.shape)
-    inside = rng.uniform(-0.02, 0.02, (200, 2)) + [0.3, 0.51]  # behind the arc, inside
-    beside = inside + [0.09, 0.0]
+    inside = rng.uniform(-0.02, 0.02, (200, 2)) + np.array([0.3, 0.51])  # behind the arc
+    beside = inside + np.array([0.09, 0.0])
     assert within_round(inside, arc, 0.005, 0.15) == 1.0
     assert within_round(beside, arc, 0.005, 0.15) == 0.0
     line = np.column_stack([np.linspace(0, 0.2, 100), np.full(100, 0.5)])  # a box's face
