@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...frames import RGBDFrame
-from ..tabletop import SupportPlane, TabletopConfig, flat_objects
+from ..tabletop import SupportPlane, TabletopConfig, find_support_plane, flat_objects
 from .boundaries import concave_bend, depth_steps
 from .merging import MergeConfig, merge_parts, relabel_like
 from .proposals import fill_enclosed, grow_regions, seed_regions
@@ -39,6 +39,9 @@ class ClutterConfig:
     step_min_m: float = 0.01
     seed_erode_px: int = 2  # seeds shrink by this much before labelling (640x480)
     grow_px: float = 6.0  # cut lines and missing pixels join a region this close (640x480)
+    # wider frames are segmented at every n-th pixel, n making them at most this wide: the cues
+    # need no more (measured on the 1280x720 frames, real and rendered: see bench/segmentation)
+    max_width_px: int = 640
 
 
 @dataclass
@@ -50,11 +53,55 @@ class ClutterSegmentation:
 def segment_clutter(
     frame: RGBDFrame, config: ClutterConfig = ClutterConfig()
 ) -> ClutterSegmentation:
-    """Object masks of everything standing on the table, on another object, or lying flat."""
+    """Object masks of everything standing on the table, on another object, or lying flat.
+    A frame over ``config.max_width_px`` wide is segmented at a whole fraction of its size
+    and the masks scaled back (see ``ClutterConfig.max_width_px``)."""
+    factor = int(np.ceil(frame.camera.width / config.max_width_px))
+    if factor <= 1:
+        return _segment(frame, config)
+    # the plane from every pixel: RANSAC's choice between a bin's floor and its walls is
+    # close, and the sampled points alone tipped it to a wall on bin_sequence/000
+    raw = organised_points(frame.depth_m, frame.camera).reshape(-1, 3)
+    valid = np.isfinite(raw[:, 2]) & (raw[:, 2] <= config.table.max_depth_m)
+    plane = find_support_plane(raw[valid], config.table) if valid.sum() >= 100 else None
+    if plane is None:
+        return ClutterSegmentation(None, [])
+    small = _every_nth_pixel(frame, factor)
+    seg = _segment(small, config, plane)
+    h, w = frame.depth.shape
+    rows, cols = np.arange(h) // factor, np.arange(w) // factor
+    rows, cols = (
+        np.minimum(rows, small.depth.shape[0] - 1),
+        np.minimum(cols, small.depth.shape[1] - 1),
+    )
+    return ClutterSegmentation(seg.plane, [m[rows][:, cols] for m in seg.masks])
+
+
+def _every_nth_pixel(frame: RGBDFrame, n: int) -> RGBDFrame:
+    """The frame sampled at every ``n``-th pixel (measured depths, none averaged across an
+    edge), with the intrinsics that sampling implies (pixel n*u of the frame is pixel u)."""
+    from dataclasses import replace
+
+    depth = frame.depth[::n, ::n]
+    cam = replace(
+        frame.camera,
+        width=depth.shape[1],
+        height=depth.shape[0],
+        fx=frame.camera.fx / n,
+        fy=frame.camera.fy / n,
+        cx=frame.camera.cx / n,
+        cy=frame.camera.cy / n,
+    )
+    return RGBDFrame(np.ascontiguousarray(frame.color[::n, ::n]), np.ascontiguousarray(depth), cam)
+
+
+def _segment(
+    frame: RGBDFrame, config: ClutterConfig, plane: SupportPlane | None = None
+) -> ClutterSegmentation:
     h, w = frame.depth.shape
     px = w / 640.0  # pixel sizes are set for 640x480 and scale with the image
     raw = organised_points(frame.depth_m, frame.camera)
-    surface = find_work_surface(raw, config.table)
+    surface = find_work_surface(raw, config.table, plane)
     if surface is None:
         return ClutterSegmentation(None, [])
     height = surface.height

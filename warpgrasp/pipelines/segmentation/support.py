@@ -28,16 +28,19 @@ class WorkSurface:
     noise_floor: np.ndarray  # (H, W) metres: heights below this are the table's noise
 
 
-def find_work_surface(points: np.ndarray, config: TabletopConfig) -> WorkSurface | None:
+def find_work_surface(
+    points: np.ndarray, config: TabletopConfig, plane: SupportPlane | None = None
+) -> WorkSurface | None:
     """The table under the objects (``points``: (H, W, 3) organised, NaN where missing), or
-    None when no plane faces the camera."""
+    None when no plane faces the camera. ``plane``: the support plane when it is known
+    already (found on the frame at full size), else it is searched for in ``points``."""
     h, w = points.shape[:2]
     flat = points.reshape(-1, 3)
     valid = np.isfinite(flat[:, 2]) & (flat[:, 2] <= config.max_depth_m)
     pts = flat[valid]
     if len(pts) < 100:
         return None
-    plane = find_support_plane(pts, config)
+    plane = plane or find_support_plane(pts, config)
     if plane is None:
         return None
     height = np.full(h * w, np.nan)
