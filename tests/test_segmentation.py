@@ -262,8 +262,6 @@ def test_a_wall_or_a_few_readings_give_no_objects() -> None:
     assert segment_clutter(RGBDFrame(color, sparse, CAM)).masks == []
 
 
-@pytest.mark.shared_data
-@pytest.mark.slow
 def test_a_round_wholes_circle_holds_its_inside_and_nothing_else_is_round() -> None:
     """A cup's outside seen from the front is an arc of its rim; its inside, seen over the
     rim, lies behind the arc: out of the arc's hull, inside its circle."""
@@ -280,6 +278,8 @@ def test_a_round_wholes_circle_holds_its_inside_and_nothing_else_is_round() -> N
     assert within_round(inside * 10, arc * 10, 0.005, 0.15) == 0.0  # a 40 cm "cup": no
 
 
+@pytest.mark.shared_data
+@pytest.mark.slow
 def test_real_annotated_frames(shared_data: Path) -> None:
     ann = json.loads((shared_data / "annotations.json").read_text())
     alone = objects = spurious = 0
