@@ -86,6 +86,27 @@ def test_a_failing_frame_is_recorded_and_the_others_complete(tmp_path) -> None:
     assert not (out / "meshes" / "f1").exists() and not (out / "views" / "f1.html").exists()
 
 
+def test_the_summary_names_the_failed_frame_and_no_meshes_means_none_are_asked_for(
+    tmp_path,
+) -> None:
+    inp = tmp_path / "in"
+    for k, value in enumerate([10, 99]):
+        save_frame(inp / f"f{k}", value)
+    asked: list = []
+
+    def predict(frame, options):
+        asked.append(options)
+        return stub_predict(frame, options)
+
+    out = tmp_path / "out"
+    Replay(inp, out, [predict], ReplayConfig(meshes="none", views=False)).run()
+    assert asked and all(not o.include_mesh and not o.include_mask for o in asked)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failures"] == [{"frame_id": "f1", "error": summary["failures"][0]["error"]}]
+    assert "this frame fails" in summary["failures"][0]["error"]
+    assert not (out / "meshes").exists()
+
+
 @pytest.mark.parametrize("frame_id", ["", ".", "..", ".hidden", "CON", "a" * 101])
 def test_awkward_ids_still_get_plain_distinct_names(frame_id) -> None:
     name = output_name(frame_id)

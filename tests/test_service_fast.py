@@ -206,6 +206,13 @@ def test_no_infinity_reaches_a_demonstration_answer(tmp_path, monkeypatch) -> No
     assert [d["self_error_mm"] for d in listed.json()["demonstrations"]] == [None, None]
 
 
+def test_a_demonstrations_folder_that_does_not_exist_yet_is_made(tmp_path) -> None:
+    folder = tmp_path / "not" / "yet" / "there"
+    with stub_service(demonstrations_dir=folder) as (client, _):
+        assert client.get("/v1/demonstrations").json() == {"demonstrations": []}
+    assert folder.is_dir()
+
+
 def test_deleting_demonstrations_by_name() -> None:
     with stub_service() as (client, _):
         assert client.delete("/v1/demonstrations/nobody").status_code == 404
