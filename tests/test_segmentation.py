@@ -278,6 +278,31 @@ def test_a_round_wholes_circle_holds_its_inside_and_nothing_else_is_round() -> N
     assert within_round(inside * 10, arc * 10, 0.005, 0.15) == 0.0  # a 40 cm "cup": no
 
 
+def _stud_on_a_brick(stud_rgb, stud_top_m):
+    """A 40x40 mm brick top (label 1, 30 mm high, its edge on the table) with a 10x10 mm
+    stud (label 2) on it; 1 px = 1 mm along the table."""
+    labels = np.zeros((60, 60), np.int32)
+    labels[10:50, 10:50] = 1
+    labels[25:35, 25:35] = 2
+    height = np.where(labels == 1, 0.03, np.nan)
+    height[10:50, 10] = 0.005  # the brick's foot, on the table
+    height[labels == 2] = stud_top_m
+    color = np.zeros((60, 60, 3), np.uint8)
+    color[labels == 1] = (100, 150, 50)
+    color[labels == 2] = stud_rgb
+    ys, xs = np.mgrid[0:60, 0:60]
+    planar = np.stack([xs, ys], -1) / 1000.0
+    return merge_parts(labels, color, height, labels > 0, planar, MergeConfig(), 20)
+
+
+def test_a_small_feature_of_its_wholes_colour_rising_from_its_top_joins_it() -> None:
+    """A brick's stud (a chromaticity 0.025 away, just past what the border test allows) joins
+    the brick; something taller than a feature, or of another colour, stays apart."""
+    assert _stud_on_a_brick((107, 147, 46), 0.05).max() == 1  # rises 2 cm: a stud
+    assert _stud_on_a_brick((107, 147, 46), 0.07).max() == 2  # rises 4 cm: put on it
+    assert _stud_on_a_brick((120, 140, 40), 0.05).max() == 2  # another colour (0.074 away)
+
+
 @pytest.mark.shared_data
 @pytest.mark.slow
 def test_real_annotated_frames(shared_data: Path) -> None:
@@ -299,7 +324,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 34, alone  # measured 36 of 43 (the tabletop segmenter: 22)
-    assert spurious <= 14, spurious  # measured 12 over the six frames (13 before round wholes)
+    assert spurious <= 14, spurious  # measured 11 over the six frames (13 before this session)
 
 
 @pytest.mark.shared_data

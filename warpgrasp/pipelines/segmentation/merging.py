@@ -41,6 +41,11 @@ class MergeConfig:
     within_colour_distance: float = 0.1
     rise_m: float = 0.01
     max_round_radius_m: float = 0.15  # a round whole (a cup, a bowl) is at most this wide
+    # a part rising out of its whole joins it when it is this small beside it, rises at most
+    # this much and is this close in colour: a feature of the whole, not a thing put on it
+    feature_share: float = 0.35
+    feature_rise_m: float = 0.03
+    feature_colour_distance: float = 0.03
     base_height_m: float = 0.02  # a region with pixels this low over the table stands there
     min_base_px: int = 10
 
@@ -161,9 +166,16 @@ def _lies_within(
         return False
     lo_p, hi_p = np.percentile(heights[part], [10, 90])
     lo_w, hi_w = np.percentile(heights[whole], [75, 95])
-    if hi_p > hi_w + config.rise_m:
-        return False  # it rises out of the whole: another object (a shaker in a bowl)
     share, margin = config.footprint_share, config.footprint_margin_m
+    if hi_p > hi_w + config.rise_m:
+        # it rises out of the whole: another object (a shaker in a bowl), unless it is a
+        # small feature of the whole's own colour on its top (a brick's studs, a knob)
+        feature = bool(
+            len(planar[part]) <= config.feature_share * len(planar[whole])
+            and hi_p <= hi_w + config.feature_rise_m
+            and np.linalg.norm(chroma[part] - chroma[whole]) <= config.feature_colour_distance
+        )
+        return feature and within_footprint(planar[part], planar[whole], margin) >= share
     # high and within a round whole's circle, not rising out of it: the top of its inside,
     # seen over the front rim (a mug's inner wall), not something resting on it
     if within_round(planar[part], planar[whole], margin, config.max_round_radius_m) >= share:
