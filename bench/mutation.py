@@ -3,7 +3,7 @@
 against the fast tier; the survivors, with their diffs, go into docs/BENCHMARKS.md.
 
 All ~5,200 mutants at about 8 s each (2 cores) would take half a day, so a deterministic
-sample is run, dealt evenly to the modules (about 15 min for the default 80). ``--sample N``
+sample is run, dealt evenly to the modules (about 6 min for the default 80). ``--sample N``
 sets the total (``--sample 0``: all of them)."""
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ ORDER = [
     "grasp_transfer.py",
     "grasp_success.py",
     "service.py",
-    "mutation.py",  # last: it reruns the fast tier once per mutant (about 15 min)
+    "mutation.py",  # last: it reruns the fast tier's tests of each mutant (about 6 min)
 ]
 
 

@@ -46,6 +46,8 @@ def test_kabsch_recovers_a_known_transform() -> None:
     np.testing.assert_allclose(kabsch(pts, moved), t, atol=1e-9)
     with pytest.raises(ValueError, match="kabsch needs"):
         kabsch(pts[:2], moved[:2])
+    with pytest.raises(ValueError, match="kabsch needs"):  # a mutmut survivor: sizes differ
+        kabsch(pts, moved[:40])
 
 
 @pytest.mark.parametrize("seed", range(4))
