@@ -2,7 +2,7 @@
 ``warpgrasp/models/grasping`` and ``warpgrasp/pipelines`` (configured in pyproject.toml), run
 against the fast tier; the survivors, with their diffs, go into docs/BENCHMARKS.md.
 
-All ~5,200 mutants at about 8 s each (2 cores) would take half a day, so a deterministic
+All ~6,000 mutants would take hours on 2 cores, so a deterministic
 sample is run, dealt evenly to the modules (about 6 min for the default 80). ``--sample N``
 sets the total (``--sample 0``: all of them)."""
 
