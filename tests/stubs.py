@@ -52,6 +52,13 @@ class StubPipeline:
         self.user_demos = list(demos)
 
 
+def stub_app(stub: StubPipeline, settings: dict[str, Any]) -> Any:
+    """The real app whose start-up loads ``stub`` (demonstrations in a fresh temporary folder
+    unless the settings name one)."""
+    settings.setdefault("demonstrations_dir", tempfile.mkdtemp(prefix="warpgrasp-demos-"))
+    return create_app(Settings(**settings), build=lambda s, device: ({}, stub))
+
+
 @contextmanager
 def stub_service(
     pipeline: StubPipeline | None = None, raise_server_exceptions: bool = False, **settings: Any
@@ -59,8 +66,7 @@ def stub_service(
     """The real app on a stub pipeline, started (ready) and stopped around the block. Server
     errors come back as 500 responses, as a client would see them."""
     stub = pipeline or StubPipeline()
-    settings.setdefault("demonstrations_dir", tempfile.mkdtemp(prefix="warpgrasp-demos-"))
-    app = create_app(Settings(**settings), build=lambda s, device: ({}, stub))
+    app = stub_app(stub, settings)
     with TestClient(app, raise_server_exceptions=raise_server_exceptions) as client:
         stub.frames.clear()  # the warm-up frame
         try:
@@ -85,9 +91,8 @@ def stub_uvicorn(
     from .live_server import free_port
 
     stub = pipeline or StubPipeline()
-    settings.setdefault("demonstrations_dir", tempfile.mkdtemp(prefix="warpgrasp-demos-"))
     port = free_port()
-    app = create_app(Settings(**settings), build=lambda s, device: ({}, stub))
+    app = stub_app(stub, settings)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

@@ -59,24 +59,20 @@ def frame_form(scene):
     )
 
 
+def post_mug_demonstration(url, files, data, gripper_pose, name, box) -> httpx.Response:
+    """POST /v1/demonstrations of the mug in ``box``, as a user's form sends it."""
+    form = {"category": "mug", "gripper_pose": json.dumps(gripper_pose), "name": name}
+    form["box"] = json.dumps(box)
+    return httpx.post(f"{url}/v1/demonstrations", files=files, data={**data, **form}, timeout=120)
+
+
 def test_demonstration_over_http_changes_predict(tmp_path: Path, two_mugs) -> None:
     scene, pose, box = two_mugs
     with live_server({"WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path / "demos")}) as url:
         files, data = frame_form(scene)
         before = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
         assert not any(g["source"] == "my_rim" for o in before["objects"] for g in o["grasps"])
-        r = httpx.post(
-            f"{url}/v1/demonstrations",
-            files=files,
-            timeout=120,
-            data={
-                **data,
-                "category": "mug",
-                "gripper_pose": json.dumps(pose.tolist()),
-                "name": "my_rim",
-                "box": json.dumps(box),
-            },
-        )
+        r = post_mug_demonstration(url, files, data, pose.tolist(), "my_rim", box)
         assert r.status_code == 201, r.text
         assert r.json()["name"] == "my_rim" and r.json()["held_points"] >= 12
         assert [
@@ -208,18 +204,7 @@ def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli
             key=lambda o: min(o["box_xyxy"][2], x1) - max(o["box_xyxy"][0], x0),
         )
         grasp_pose = mine["grasps"][0]["pose"]  # {"matrix", "position", "quaternion_xyzw"}
-        r = httpx.post(
-            f"{url}/v1/demonstrations",
-            files=files,
-            timeout=120,
-            data={
-                **data,
-                "category": "mug",
-                "gripper_pose": json.dumps(grasp_pose),
-                "name": "from_predict",
-                "box": json.dumps(box),
-            },
-        )
+        r = post_mug_demonstration(url, files, data, grasp_pose, "from_predict", box)
         assert r.status_code == 201, r.text
         after = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
         same = [o for o in after["objects"] if o["box_xyxy"] == mine["box_xyxy"]]

@@ -154,8 +154,7 @@ def cmd_models(args: argparse.Namespace) -> int:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     from .frames import FrameError, RGBDFrame
-    from .models.zoo import available, load_model
-    from .pipelines.factory import build_pipeline
+    from .pipelines.factory import load_pipeline
     from .results import PredictOptions
     from .settings import Settings, SettingsError
 
@@ -165,9 +164,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     except (FrameError, SettingsError) as exc:
         raise CLIError(str(exc)) from None
     classes = _class_list(args.classes)
-    pipeline = build_pipeline(
-        settings, {n: load_model(n) for n in available()}, settings.resolved_device()
-    )
+    _, pipeline = load_pipeline(settings)
     result = pipeline.predict(
         frame,
         PredictOptions(classes=classes, max_objects=args.max_objects, include_mask=args.masks),
@@ -215,7 +212,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"removed {args.name}")
         return 0
     from .frames import FrameError, RGBDFrame, parse_pose
-    from .models.zoo import available, load_model
     from .pipelines.demonstrations import record_demonstration
 
     try:
@@ -235,14 +231,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise CLIError("--pixel takes x,y")
     if any(d.name == args.name for d in store.list()):
         raise CLIError(f"a demonstration {args.name!r} exists in {store.folder}; remove it first")
-    from .pipelines.factory import build_pipeline
+    from .pipelines.factory import load_pipeline
     from .settings import Settings, SettingsError
 
     try:  # the pipeline /predict and POST /v1/demonstrations run, from the same settings
-        settings = Settings.from_env()
-        pipeline = build_pipeline(
-            settings, {n: load_model(n) for n in available()}, settings.resolved_device()
-        )
+        _, pipeline = load_pipeline(Settings.from_env())
     except SettingsError as exc:
         raise CLIError(str(exc)) from None
     try:
@@ -307,8 +300,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         import torch
 
-        from .models.zoo import available, load_model
-        from .pipelines.factory import build_pipeline
+        from .pipelines.factory import build_pipeline, bundled_models
         from .settings import Settings, SettingsError
 
         try:
@@ -316,7 +308,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         except SettingsError as exc:
             raise CLIError(str(exc)) from None
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // args.workers))
-        models = {n: load_model(n) for n in available()}
+        models = bundled_models()
         fns = [
             build_pipeline(settings, models, settings.resolved_device()).predict
             for _ in range(args.workers)

@@ -167,13 +167,14 @@ class _Core:
 
     def after_failure(self, attempt: int, method: str, exc: httpx.TransportError) -> float:
         """Seconds to wait before sending again after a transport failure; raises the
-        WarpgraspError that says what happened when it is not to be sent again. Sent again only when the server cannot have the request: the connection was
-        never made (refused, or timed out connecting), or the method is a read (GET, HEAD).
-        A POST that went out and got no answer (a read timeout, the connection dropped
-        mid-request) is not sent again: the server may be working on that frame, and a second
-        copy would queue it twice."""
+        WarpgraspError that says what happened when it is not to be sent again. Sent again
+        only when the server cannot have the request: the connection was never made (refused,
+        or timed out connecting), or the method is a read (GET, HEAD). A POST that went out
+        and got no answer (a read timeout, the connection dropped mid-request) is not sent
+        again: the server may be working on that frame, and a second copy would queue it
+        twice."""
         never_sent = isinstance(exc, (httpx.ConnectError, httpx.ConnectTimeout))
-        if never_sent or (method in ("GET", "HEAD") and isinstance(exc, httpx.TransportError)):
+        if never_sent or method in ("GET", "HEAD"):
             wait = self.delay(attempt, None)
             if wait is not None:
                 return wait

@@ -19,13 +19,27 @@ def check_backends(settings: Settings) -> None:
 
         import_detectron2()
     elif settings.detector == "grounding-dino":
-        from ..models.detectors.grounding_dino import _import_transformers
+        from ..models.detectors.grounding_dino import import_transformers
 
-        _import_transformers()
+        import_transformers()
     if settings.segmenter == "sam":
         from ..models.segmenters.sam import import_segment_anything
 
         import_segment_anything()
+
+
+def bundled_models() -> dict[str, Any]:
+    """Every category model of the bundled zoo, by name."""
+    from ..models.zoo import available, load_model
+
+    return {name: load_model(name) for name in available()}
+
+
+def load_pipeline(settings: Settings, device: str | None = None) -> tuple[dict[str, Any], Pipeline]:
+    """The bundled models and the pipeline the settings ask for (on the settings' device
+    unless ``device`` is given): what the service, ``predict`` and ``demo add`` run."""
+    models = bundled_models()
+    return models, build_pipeline(settings, models, device or settings.resolved_device())
 
 
 def build_pipeline(

@@ -140,9 +140,9 @@ def output_name(frame_id: str) -> str:
     and ``~`` with a hash of the whole id (``a b`` -> ``a_b~…``: ``~`` is never in a kept
     name, so it cannot meet the frame really named ``a_b``)."""
     plain = _plain(frame_id)
-    if plain == frame_id and frame_id == frame_id.lower() and 0 < len(frame_id) <= 100:
-        if not frame_id.startswith("."):
-            return frame_id
+    kept = plain == frame_id == frame_id.lower() and 0 < len(frame_id) <= 100
+    if kept and not frame_id.startswith("."):
+        return frame_id
     digest = hashlib.sha1(frame_id.encode("utf-8", "surrogatepass")).hexdigest()[:10]
     return f"{plain[:60].lstrip('.') or 'frame'}~{digest}"
 

@@ -52,15 +52,8 @@ PUBLIC_GETS = {"/healthz", "/viewer", "/viewer/plotly.min.js"}
 
 PipelineBuilder = Callable[[Settings, str], tuple[dict[str, Any], Any]]
 """``(settings, device) -> (shape models by name, pipeline)``: what start-up loads. The default
-loads the bundled zoo and the configured backends; tests pass a stub pipeline."""
-
-
-def _build_pipeline(settings: Settings, device: str) -> tuple[dict[str, Any], Any]:
-    from ..models.zoo import available, load_model
-    from ..pipelines.factory import build_pipeline
-
-    shape_models = {name: load_model(name) for name in available()}
-    return shape_models, build_pipeline(settings, shape_models, device)
+(``factory.load_pipeline``) loads the bundled zoo and the configured backends; tests pass a
+stub pipeline."""
 
 
 class ServiceState:
@@ -68,7 +61,11 @@ class ServiceState:
 
     def __init__(self, settings: Settings, build: PipelineBuilder | None = None):
         self.settings = settings
-        self.build = build or _build_pipeline
+        if build is None:  # imported here: the models' code loads only when a service starts
+            from ..pipelines.factory import load_pipeline
+
+            build = load_pipeline
+        self.build: PipelineBuilder = build
         self.ready = False
         self.shape_models: dict[str, Any] = {}
         self.device = "cpu"
@@ -140,6 +137,11 @@ def _finite(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_finite(v) for v in value]
     return value
+
+
+def _loading() -> JSONResponse:
+    """503 for a request that needs what start-up has not loaded yet."""
+    return _error(503, "the service is still loading its models", headers={"Retry-After": "2"})
 
 
 def _error(
@@ -327,9 +329,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         """Validate, admit, run in the pool: the frame and its result, or the error response.
         ``force`` overrides options (the viewer always wants masks and meshes)."""
         if not state.ready or state.pipeline is None or state.pool is None:
-            return _error(
-                503, "the service is still loading its models", headers={"Retry-After": "2"}
-            )
+            return _loading()
         try:
             opts = PredictOptions.model_validate_json(options) if options else PredictOptions()
             if force:
@@ -479,9 +479,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         from ..pipelines.demonstrations import record_demonstration
 
         if not state.ready:
-            return _error(
-                503, "the service is still loading its models", headers={"Retry-After": "2"}
-            )
+            return _loading()
         try:
             pose = parse_pose(json.loads(gripper_pose), "gripper_pose")
         except json.JSONDecodeError as exc:
@@ -539,9 +537,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         from ..models.grasping.demonstration import DemonstrationError
 
         if not state.ready:  # the store and the pipeline exist only once loading is done
-            return _error(
-                503, "the service is still loading its models", headers={"Retry-After": "2"}
-            )
+            return _loading()
         try:
             gone = state.demos.delete(name)
         except DemonstrationError as exc:

@@ -12,7 +12,7 @@ import numpy as np
 from .base import Detections, MissingBackendError
 
 
-def _import_transformers():  # type: ignore[no-untyped-def]
+def import_transformers():  # type: ignore[no-untyped-def]
     try:
         import transformers
     except ImportError as exc:
@@ -44,7 +44,7 @@ class GroundingDinoDetector:
         box_threshold: float = 0.3,
         text_threshold: float = 0.25,
     ):
-        tf = _import_transformers()
+        tf = import_transformers()
         folder = Path(folder)
         if not folder.is_dir():
             raise FileNotFoundError(f"Grounding DINO folder not found: {folder}")

@@ -13,7 +13,7 @@ touching ones). Its parts, in order:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -69,19 +69,13 @@ def segment_clutter(
     small = _every_nth_pixel(frame, factor)
     seg = _segment(small, config, plane)
     h, w = frame.depth.shape
-    rows, cols = np.arange(h) // factor, np.arange(w) // factor
-    rows, cols = (
-        np.minimum(rows, small.depth.shape[0] - 1),
-        np.minimum(cols, small.depth.shape[1] - 1),
-    )
+    rows, cols = np.arange(h) // factor, np.arange(w) // factor  # pixel n*u+k came from u
     return ClutterSegmentation(seg.plane, [m[rows][:, cols] for m in seg.masks])
 
 
 def _every_nth_pixel(frame: RGBDFrame, n: int) -> RGBDFrame:
     """The frame sampled at every ``n``-th pixel (measured depths, none averaged across an
     edge), with the intrinsics that sampling implies (pixel n*u of the frame is pixel u)."""
-    from dataclasses import replace
-
     depth = frame.depth[::n, ::n]
     cam = replace(
         frame.camera,

@@ -162,7 +162,8 @@ def _lies_within(
     """Is ``part`` a piece of ``whole`` by the geometry (see MergeConfig.footprint_share)?"""
     if len(planar[part]) < 3 or len(planar[whole]) < 3:
         return False
-    if np.linalg.norm(chroma[part] - chroma[whole]) > config.within_colour_distance:
+    colour = np.linalg.norm(chroma[part] - chroma[whole])
+    if colour > config.within_colour_distance:
         return False
     lo_p, hi_p = np.percentile(heights[part], [10, 90])
     lo_w, hi_w = np.percentile(heights[whole], [75, 95])
@@ -173,7 +174,7 @@ def _lies_within(
         feature = bool(
             len(planar[part]) <= config.feature_share * len(planar[whole])
             and hi_p <= hi_w + config.feature_rise_m
-            and np.linalg.norm(chroma[part] - chroma[whole]) <= config.feature_colour_distance
+            and colour <= config.feature_colour_distance
         )
         return feature and within_footprint(planar[part], planar[whole], margin) >= share
     # high and within a round whole's circle, not rising out of it: the top of its inside,
@@ -216,15 +217,14 @@ def merge_parts(
         stands = np.bincount(labels.ravel(), weights=low.ravel(), minlength=len(areas))
         boxes = ndimage.find_objects(labels)
         involved = {k for pair in adj for k in pair}
-        outline = {k: outline_length(labels[boxes[k - 1]] == k) for k in involved}
-        chroma = {
-            k: chromaticity(color[boxes[k - 1]], (labels[boxes[k - 1]] == k) & core[boxes[k - 1]])
-            for k in involved
-        }
-        xy, hs = {}, {}
+        outline, chroma, xy, hs = {}, {}, {}, {}
         for k in involved:
-            m = (labels[boxes[k - 1]] == k) & core[boxes[k - 1]]
-            hk, pk = height[boxes[k - 1]][m], planar[boxes[k - 1]][m]
+            box = boxes[k - 1]
+            region = labels[box] == k
+            outline[k] = outline_length(region)
+            m = region & core[box]
+            chroma[k] = chromaticity(color[box], m)
+            hk, pk = height[box][m], planar[box][m]
             ok = np.isfinite(hk)
             hs[k], xy[k] = hk[ok][::4], pk[ok][::4]  # every fourth pixel is plenty
         candidates: list[tuple[float, int, int]] = []  # (priority, part, whole)

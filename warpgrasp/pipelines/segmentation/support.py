@@ -40,7 +40,7 @@ def find_work_surface(
     pts = flat[valid]
     if len(pts) < 100:
         return None
-    plane = plane or find_support_plane(pts, config)
+    plane = plane if plane is not None else find_support_plane(pts, config)
     if plane is None:
         return None
     height = np.full(h * w, np.nan)

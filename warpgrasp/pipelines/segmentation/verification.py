@@ -49,12 +49,12 @@ def verify_objects(
     config: VerifyConfig = VerifyConfig(),
 ) -> list[np.ndarray]:
     """Masks (H, W) bool of the regions of ``labels`` (1..n) that are objects, in label
-        order. ``area`` (H, W) bool: the pixels standing above the table's noise; a region is
-    judged by its own such pixels, not by those it took in (a bowl's floor, missing depth at its
-    edges), or a box floating over the table would stand on the table pixels grown into its mask.
-    ``points``: (H, W, 3) organised, NaN where depth is missing. A low object must
-        differ in colour from the table around it: a low patch that looks like the table is its
-        depth noise (dark or shiny spots)."""
+    order. ``area`` (H, W) bool: the pixels standing above the table's noise; a region is
+    judged by its own such pixels, not by those it took in (a bowl's floor, missing depth at
+    its edges), or a box floating over the table would stand on the table pixels grown into
+    its mask. ``points``: (H, W, 3) organised, NaN where depth is missing. A low object must
+    differ in colour from the table around it: a low patch that looks like the table is its
+    depth noise (dark or shiny spots)."""
     n = int(labels.max())
     boxes = ndimage.find_objects(labels)
     standing = np.zeros(n + 1, dtype=bool)
