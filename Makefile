@@ -9,7 +9,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 # The PyTorch build checked on the project's machines; override for another platform or CUDA.
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
-EXTRAS ?= dev,hf,realsense,sim,sam
+EXTRAS ?= dev,hf,realsense,sim,sam,ray
 DEPS_HASH := $(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
 STAMP := $(VENV)/.installed-$(EXTRAS)-$(DEPS_HASH)
 

@@ -289,3 +289,26 @@ def test_the_readme_auth_table_holds_for_every_endpoint() -> None:
     with stub_service() as (client, _):  # no key configured: nothing asks for one
         for method, path in table:
             assert client.request(method, path.replace("{name}", "x")).status_code != 401
+
+
+def test_a_demonstration_another_process_saves_is_used_from_the_next_frame(tmp_path) -> None:
+    """Replicas (Ray Serve, or a `warpgrasp demo add` beside a running server) share the
+    folder: a file saved or removed there reaches the pipeline before the next frame, and the
+    pipeline is not handed the same list again while nothing changed."""
+    from warpgrasp.pipelines.demonstrations import DemonstrationStore
+
+    frame = frame_form()
+    with stub_service(demonstrations_dir=tmp_path) as (client, stub):
+        assert stub.user_demos == []
+        other = DemonstrationStore(tmp_path)  # another process's view of the folder
+        other.save(demonstration("from_elsewhere", source="user"))
+        assert client.post("/predict", **frame).status_code == 200
+        assert [d.name for d in stub.user_demos] == ["from_elsewhere"]
+        handed = stub.user_demos
+        assert client.post("/predict", **frame).status_code == 200
+        assert stub.user_demos is handed  # unchanged folder: not reloaded
+        models = client.get("/v1/models").json()
+        other.delete("from_elsewhere")
+        assert client.post("/predict", **frame).status_code == 200
+        assert stub.user_demos == []
+    assert models["version"]

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -269,6 +270,27 @@ def _class_list(text: str | None) -> list[str] | None:
     return [c.strip() for c in text.split(",") if c.strip()] if text else None
 
 
+def _ray_replay_workers(args: argparse.Namespace, settings: Any, config: Any) -> tuple[Any, str]:
+    """Replay's processors as Ray actors on the cluster ``--ray`` names (a local one when it
+    names none). Paths go to the workers absolute: they may run in another folder or node."""
+    from .distributed.cluster import connect, import_ray
+    from .distributed.replay import start_workers
+    from .models.detectors.base import MissingBackendError
+
+    address = None if args.ray == "local" else args.ray
+    try:
+        # shut down at the end only a connection this command made
+        args.ray_owned = not import_ray().is_initialized()
+        connect(address)
+        processors, args.ray_actors = start_workers(
+            settings, Path(args.out).resolve(), config, args.workers, args.worker_cpus
+        )
+    except (MissingBackendError, TimeoutError) as exc:
+        raise CLIError(str(exc)) from None
+    args.input = str(Path(args.input).resolve())
+    return processors, f"ray {address or 'local'} ({args.workers} workers)"
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     import os
 
@@ -286,6 +308,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         retry_errors=args.retry_errors,
         seed=args.seed,
     )
+    processors = None
+    if args.server and args.ray:
+        raise CLIError("--server and --ray: choose one")
     if args.server:
         from .clients.sdk import Client
 
@@ -298,22 +323,27 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
         fns, source = [remote] * args.workers, f"server {args.server}"
     else:
-        import torch
-
-        from .pipelines.factory import build_pipeline, bundled_models
         from .settings import Settings, SettingsError
 
         try:
             settings = Settings.from_env()
         except SettingsError as exc:
             raise CLIError(str(exc)) from None
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // args.workers))
-        models = bundled_models()
-        fns = [
-            build_pipeline(settings, models, settings.resolved_device()).predict
-            for _ in range(args.workers)
-        ]
-        source = "in-process"
+        if args.ray:
+            processors, source = _ray_replay_workers(args, settings, config)
+            fns = []
+        else:
+            import torch
+
+            from .pipelines.factory import build_pipeline, bundled_models
+
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // args.workers))
+            models = bundled_models()
+            fns = [
+                build_pipeline(settings, models, settings.resolved_device()).predict
+                for _ in range(args.workers)
+            ]
+            source = "in-process"
     bar = tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
 
     def progress(n: int, total: int | None, summary: ReplaySummary) -> None:
@@ -323,11 +353,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
         bar.update(n - bar.n)
 
     try:
-        summary = Replay(args.input, args.out, fns, config, source).run(progress)
+        summary = Replay(args.input, args.out, fns, config, source, processors).run(progress)
     except ReplayError as exc:
         raise CLIError(str(exc)) from None
     finally:
         bar.close()
+        if args.ray:  # the workers go now, whoever owns the cluster
+            import ray
+
+            for actor in getattr(args, "ray_actors", []):
+                ray.kill(actor)
+            if getattr(args, "ray_owned", False):
+                ray.shutdown()
     state = "interrupted" if summary.interrupted else "done"
     print(
         f"{state}: {summary.frames} frames processed ({summary.ok} ok, {summary.errors} errors), "
@@ -421,6 +458,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
         check_backends(settings)
     except (SettingsError, MissingBackendError) as exc:
         raise CLIError(str(exc)) from None
+    if args.ray:
+        return _serve_on_ray(args, settings)
+    given = [
+        f
+        for f in ("address", "replicas", "autoscale", "replica_cpus")
+        if getattr(args, f) is not None
+    ]
+    if given:
+        raise CLIError(f"--{given[0].replace('_', '-')} needs --ray")
     uvicorn.run(
         create_app(settings),
         host=args.host,
@@ -428,6 +474,56 @@ def cmd_serve(args: argparse.Namespace) -> int:
         log_level=args.log_level,
         timeout_graceful_shutdown=30,
     )
+    return 0
+
+
+def _serve_on_ray(args: argparse.Namespace, settings: Any) -> int:
+    """The same app as Ray Serve replicas, until Ctrl-C or SIGTERM (which remove the app; a
+    local cluster this command started goes with it)."""
+    import signal
+    import threading
+
+    from .distributed import serving
+    from .distributed.cluster import connect
+    from .models.detectors.base import MissingBackendError
+
+    try:
+        options = serving.ServeOptions(
+            replicas=1 if args.replicas is None else args.replicas,
+            autoscale=serving.parse_autoscale(args.autoscale) if args.autoscale else None,
+            replica_cpus=1.0 if args.replica_cpus is None else args.replica_cpus,
+            host=args.host,
+            port=args.port,
+        )
+        ray = connect(args.address)
+    except (ValueError, MissingBackendError) as exc:
+        raise CLIError(str(exc)) from None
+    from ray import serve
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        serving.start(settings, options)
+        shape = (
+            f"autoscaling {options.autoscale[0]}-{options.autoscale[1]} replicas"
+            if options.autoscale
+            else f"{options.replicas} replica{'s' * (options.replicas > 1)}"
+        )
+        print(
+            f"warpgrasp on Ray Serve: http://{args.host}:{args.port} ({shape}, "
+            f"{options.replica_cpus:g} CPU each); Ctrl-C stops",
+            file=sys.stderr,
+            flush=True,
+        )
+        stop.wait()
+    finally:
+        try:
+            serve.delete(serving.APP_NAME)
+            if args.address is None:
+                serve.shutdown()
+        finally:
+            ray.shutdown()
     return 0
 
 
@@ -441,6 +537,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--log-level", default="info")
+    s.add_argument(
+        "--ray", action="store_true", help="serve as Ray Serve replicas (warpgrasp[ray])"
+    )
+    s.add_argument(
+        "--address",
+        help="with --ray: the cluster to join (auto, or ray://HOST:10001); default: a local one",
+    )
+    scale = s.add_mutually_exclusive_group()
+    scale.add_argument("--replicas", type=int, help="with --ray: how many replicas (default 1)")
+    scale.add_argument("--autoscale", metavar="MIN:MAX", help="with --ray: replicas by load")
+    s.add_argument(
+        "--replica-cpus", type=float, help="with --ray: CPUs (and torch threads) each (default 1)"
+    )
     s.set_defaults(func=cmd_serve)
 
     pr = sub.add_parser(
@@ -519,7 +628,18 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, help="results.jsonl, summary.json, meshes, views")
     rp.add_argument("--server", help="a warpgrasp server URL (else in-process)")
     rp.add_argument("--api-key", help="for --server (default: WARPGRASP_API_KEY)")
-    rp.add_argument("--workers", type=int, default=1)
+    rp.add_argument("--workers", type=int, default=1, help="frames at once (Ray actors with --ray)")
+    rp.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        metavar="ADDRESS",
+        help="run the frames on Ray actors (warpgrasp[ray]): a local cluster, or ADDRESS "
+        "(auto, ray://HOST:10001); OUT must be shared storage on a multi-node cluster",
+    )
+    rp.add_argument(
+        "--worker-cpus", type=float, default=1.0, help="with --ray: CPUs (torch threads) each"
+    )
     rp.add_argument("--classes", help="comma-separated names to look for")
     rp.add_argument("--max-objects", type=int, default=None)
     rp.add_argument("--meshes", choices=["glb", "ply", "none"], default="glb")

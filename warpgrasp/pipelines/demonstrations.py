@@ -47,6 +47,19 @@ class DemonstrationStore:
                 continue  # a broken file is skipped, not fatal
         return out
 
+    def signature(self) -> tuple[tuple[str, int, int], ...]:
+        """What is in the folder now (name, mtime, size per file): a service compares it
+        before each frame, so that a demonstration saved by another process (``warpgrasp demo
+        add``, another replica on shared storage) is used without a restart."""
+        out = []
+        for p in sorted(self.folder.glob("*.npz")):
+            try:
+                st = p.stat()
+            except FileNotFoundError:  # removed while listing
+                continue
+            out.append((p.name, st.st_mtime_ns, st.st_size))
+        return tuple(out)
+
     def save(self, demo: Demonstration) -> Path:
         with self._lock:
             return demo.save(self._path(demo.name))

@@ -147,59 +147,31 @@ def output_name(frame_id: str) -> str:
     return f"{plain[:60].lstrip('.') or 'frame'}~{digest}"
 
 
-class Replay:
-    """One replay into ``out_dir``; ``run`` processes what is not recorded yet."""
+FrameProcessor = Callable[[FrameSource], dict[str, Any]]
+"""One frame's whole work (load, predict, write its files) to its result line: a
+``FrameWriter`` around a predictor in this process, or a Ray actor (``warpgrasp.distributed``)."""
 
-    def __init__(
-        self,
-        input_path: str | Path,
-        out_dir: str | Path,
-        predict_fns: list[PredictFn],
-        config: ReplayConfig | None = None,
-        source: str = "in-process",
-    ):
-        self.input = Path(input_path)
+
+def error_line(frame_id: str, error: str, seconds: float = 0.0) -> dict[str, Any]:
+    """The result line of a frame that failed."""
+    return {
+        "frame_id": frame_id,
+        "status": "error",
+        "error": error,
+        "result": None,
+        "seconds": round(seconds, 3),
+    }
+
+
+class FrameWriter:
+    """Runs one frame and writes its mesh files and view under ``out_dir``; the result line
+    it returns is written by ``Replay`` alone (in the process that owns results.jsonl)."""
+
+    def __init__(self, out_dir: str | Path, config: ReplayConfig):
         self.out = Path(out_dir)
-        self.config = config or ReplayConfig()
-        if self.config.meshes not in MESH_FORMATS:
-            raise ReplayError(f"--meshes must be one of {MESH_FORMATS}, got {self.config.meshes!r}")
-        if not predict_fns:
-            raise ReplayError("at least one predictor is needed")
-        self.predict_fns = predict_fns
-        self.source = source
-        inp, out = self.input.resolve(), self.out.resolve()
-        if out == inp or inp in out.parents or (inp.is_file() and out == inp.parent):
-            raise ReplayError(
-                f"--out {self.out} is inside INPUT {self.input}: replay never writes there"
-            )
-        self.results_path = self.out / RESULTS_NAME
+        self.config = config
 
-    # --- bookkeeping ------------------------------------------------------------------------
-    def _check_config(self) -> None:
-        """Refuse to mix results of different options in one results file."""
-        want = {
-            "input": str(self.input.resolve()),
-            "classes": self.config.classes,
-            "max_objects": self.config.max_objects,
-            "meshes": self.config.meshes,
-            "seed": self.config.seed,
-        }
-        path = self.out / CONFIG_NAME
-        if path.is_file():
-            have = json.loads(path.read_text())
-            diff = sorted(k for k in want if have.get(k) != want[k])
-            if diff:
-                raise ReplayError(
-                    f"{self.out} holds a replay with other {', '.join(diff)} "
-                    f"({ {k: have.get(k) for k in diff} }); use another --out or remove it"
-                )
-        else:
-            self.out.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.name + ".partial")
-            tmp.write_text(json.dumps(want, indent=1))
-            tmp.replace(path)
-
-    def _options(self) -> PredictOptions:
+    def options(self) -> PredictOptions:
         return PredictOptions(
             classes=self.config.classes,
             max_objects=self.config.max_objects,
@@ -209,13 +181,12 @@ class Replay:
             seed=self.config.seed,
         )
 
-    # --- one frame (runs in a worker) -------------------------------------------------------
-    def _process(self, src: FrameSource, predict: PredictFn) -> dict[str, Any]:
+    def process(self, src: FrameSource, predict: PredictFn) -> dict[str, Any]:
         t0 = time.perf_counter()
         line: dict[str, Any] = {"frame_id": src.frame_id, "status": "ok", "error": None}
         try:
             frame = src.load()
-            result = predict(frame, self._options())
+            result = predict(frame, self.options())
             result.frame_id = src.frame_id
             line["meshes"] = self._write_outputs(src.frame_id, frame, result)
             line["result"] = result.model_dump(mode="json")
@@ -254,6 +225,62 @@ class Replay:
             obj.mask = None
         return files
 
+
+class Replay:
+    """One replay into ``out_dir``; ``run`` processes what is not recorded yet, as many frames
+    at once as it has predictors (or ``processors``, which replace them)."""
+
+    def __init__(
+        self,
+        input_path: str | Path,
+        out_dir: str | Path,
+        predict_fns: list[PredictFn],
+        config: ReplayConfig | None = None,
+        source: str = "in-process",
+        processors: list[FrameProcessor] | None = None,
+    ):
+        self.input = Path(input_path)
+        self.out = Path(out_dir)
+        self.config = config or ReplayConfig()
+        if self.config.meshes not in MESH_FORMATS:
+            raise ReplayError(f"--meshes must be one of {MESH_FORMATS}, got {self.config.meshes!r}")
+        writer = FrameWriter(self.out, self.config)
+        self.processors = processors or [partial(writer.process, predict=fn) for fn in predict_fns]
+        if not self.processors:
+            raise ReplayError("at least one predictor is needed")
+        self.source = source
+        inp, out = self.input.resolve(), self.out.resolve()
+        if out == inp or inp in out.parents or (inp.is_file() and out == inp.parent):
+            raise ReplayError(
+                f"--out {self.out} is inside INPUT {self.input}: replay never writes there"
+            )
+        self.results_path = self.out / RESULTS_NAME
+
+    # --- bookkeeping ------------------------------------------------------------------------
+    def _check_config(self) -> None:
+        """Refuse to mix results of different options in one results file."""
+        want = {
+            "input": str(self.input.resolve()),
+            "classes": self.config.classes,
+            "max_objects": self.config.max_objects,
+            "meshes": self.config.meshes,
+            "seed": self.config.seed,
+        }
+        path = self.out / CONFIG_NAME
+        if path.is_file():
+            have = json.loads(path.read_text())
+            diff = sorted(k for k in want if have.get(k) != want[k])
+            if diff:
+                raise ReplayError(
+                    f"{self.out} holds a replay with other {', '.join(diff)} "
+                    f"({ {k: have.get(k) for k in diff} }); use another --out or remove it"
+                )
+        else:
+            self.out.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".partial")
+            tmp.write_text(json.dumps(want, indent=1))
+            tmp.replace(path)
+
     # --- the batch --------------------------------------------------------------------------
     def run(
         self, progress: Callable[[int, int | None, ReplaySummary], None] | None = None
@@ -275,8 +302,8 @@ class Replay:
         previous = {signal.SIGTERM: signal.getsignal(signal.SIGTERM)} if _main_thread() else {}
         for sig in previous:
             signal.signal(sig, _raise_interrupt)  # SIGTERM stops like Ctrl-C
-        free = list(self.predict_fns)
-        busy: dict[Future[dict[str, Any]], PredictFn] = {}
+        free = list(self.processors)
+        busy: dict[Future[dict[str, Any]], FrameProcessor] = {}
         pool = ThreadPoolExecutor(max_workers=len(free), thread_name_prefix="replay")
         results = self.results_path.open("a", encoding="utf-8")
         t0 = time.perf_counter()
@@ -307,7 +334,7 @@ class Replay:
                 while not free:
                     finish_some()
                 fn = free.pop()
-                busy[pool.submit(self._process, src, fn)] = fn
+                busy[pool.submit(fn, src)] = fn
             while busy:
                 finish_some()
             summary.complete = True

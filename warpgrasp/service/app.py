@@ -75,6 +75,7 @@ class ServiceState:
         self.latency_s = 1.0  # running mean of /predict time, for an honest Retry-After
         self.metrics = Metrics()
         self.demos: Any = None  # the DemonstrationStore, once loaded
+        self.demos_seen: tuple[Any, ...] | None = None  # its signature the pipeline holds
 
     def start_pool(self) -> ThreadPoolExecutor:
         self.pool = ThreadPoolExecutor(
@@ -92,7 +93,7 @@ class ServiceState:
         self.shape_models, self.pipeline = self.build(self.settings, self.device)
 
         self.demos = DemonstrationStore(self.settings.demonstrations_dir)
-        self.pipeline.set_user_demonstrations(self.demos.list())
+        self.sync_demonstrations()
         self.warm_up()
         # what is loaded now lives as long as the service: out of the collector's sight, a
         # full collection no longer walks it (measured on tabletop_00: one /predict in three
@@ -100,6 +101,15 @@ class ServiceState:
         gc.collect()
         gc.freeze()
         self.ready = True
+
+    def sync_demonstrations(self) -> None:
+        """Give the pipeline the folder's demonstrations when they changed since it last got
+        them: another replica or ``warpgrasp demo add`` may have written there (one listing
+        of a small folder, well under a millisecond)."""
+        seen = self.demos.signature()
+        if seen != self.demos_seen:
+            self.pipeline.set_user_demonstrations(self.demos.list())
+            self.demos_seen = seen
 
     def warm_up(self) -> None:
         """One rendered frame through the pipeline before the service says it is ready: first
@@ -151,6 +161,11 @@ def _error(
     if field:
         body["field"] = field
     return JSONResponse(body, status_code=status, headers=headers)
+
+
+def app_state(app: Any) -> ServiceState:
+    """The ServiceState of an app that ``create_app`` made (it sits inside the body limit)."""
+    return app.app.state.warpgrasp  # type: ignore[no-any-return]
 
 
 def create_app(settings: Settings | None = None, build: PipelineBuilder | None = None) -> FastAPI:
@@ -252,6 +267,8 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
     @app.get("/v1/models", tags=["models"])
     def models() -> dict[str, Any]:
         """The category models and backends this server runs."""
+        if state.ready:
+            state.sync_demonstrations()
         return {
             "shape_models": [
                 {
@@ -330,6 +347,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         ``force`` overrides options (the viewer always wants masks and meshes)."""
         if not state.ready or state.pipeline is None or state.pool is None:
             return _loading()
+        state.sync_demonstrations()
         try:
             opts = PredictOptions.model_validate_json(options) if options else PredictOptions()
             if force:
@@ -529,7 +547,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             return _error(422, str(exc), "demonstration")
         finally:
             state.admission.leave()
-        state.pipeline.set_user_demonstrations(state.demos.list())
+        state.sync_demonstrations()
         return JSONResponse(_demo_json(demo), status_code=201)
 
     @app.delete("/v1/demonstrations/{name}", tags=["demonstrations"])
@@ -544,7 +562,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             return _error(422, str(exc), "name")
         if not gone:
             return _error(404, f"no demonstration named {name!r}", "name")
-        state.pipeline.set_user_demonstrations(state.demos.list())
+        state.sync_demonstrations()
         return JSONResponse({"deleted": name})
 
     return BodyLimitMiddleware(app, int(state.settings.max_upload_mb * 1024 * 1024))  # type: ignore[return-value]

@@ -42,6 +42,13 @@ class Metrics:
             "deadline stays until the worker is done with it)",
             registry=self.registry,
         )
+        self.replica = Gauge(
+            "warpgrasp_replica_info",
+            "which replica these figures are of (1; set under Ray Serve, where each replica "
+            "counts its own requests)",
+            ["replica", "node"],
+            registry=self.registry,
+        )
         self.objects = Counter(
             "warpgrasp_objects_total",
             "objects returned by label",
