@@ -42,6 +42,8 @@ CLASSES = "box,can"
 # workers fit at once (the tests check behaviour, not speed; bench/ray_scaling.py measures)
 NODE_CPUS = 2
 OBJECT_STORE = 200 * 1024 * 1024
+KEY = "ray-test-key"
+AUTH = {"Authorization": f"Bearer {KEY}"}
 
 
 def wait_until(condition, timeout: float, what: str, step: float = 0.25):  # type: ignore[no-untyped-def]
@@ -84,6 +86,7 @@ def served(cluster, tmp_path_factory):  # type: ignore[no-untyped-def]
         **os.environ,
         "WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path_factory.mktemp("demos")),
         "WARPGRASP_QUEUE_SIZE": "1",
+        "WARPGRASP_API_KEY": KEY,
     }
     cmd = [EXE, "serve", "--ray", "--address", cluster.address, "--replicas", "2"]
     proc = subprocess.Popen(
@@ -98,7 +101,7 @@ def served(cluster, tmp_path_factory):  # type: ignore[no-untyped-def]
     def ready() -> bool:
         assert proc.poll() is None, f"serve --ray exited: {proc.stdout.read()}"  # type: ignore[union-attr]
         try:
-            return httpx.get(f"{url}/readyz", timeout=2).status_code == 200
+            return httpx.get(f"{url}/readyz", headers=AUTH, timeout=2).status_code == 200
         except httpx.HTTPError:
             return False
 
@@ -120,7 +123,7 @@ def post_frame(url: str, frame: RGBDFrame, timeout: float = 60) -> httpx.Respons
         "depth": ("d.png", encode_png(frame.depth), "image/png"),
     }
     data = {"camera": json.dumps(frame.camera.to_json()), "options": '{"classes": ["box"]}'}
-    return httpx.post(f"{url}/predict", files=form, data=data, timeout=timeout)
+    return httpx.post(f"{url}/predict", files=form, data=data, headers=AUTH, timeout=timeout)
 
 
 def replica_actors() -> list:  # type: ignore[type-arg]
@@ -145,8 +148,11 @@ def test_serve_round_trip_equals_in_process_answer(served) -> None:  # type: ign
     options = {"classes": ["box", "can"]}
     from warpgrasp.clients.sdk import Client
 
-    with Client(url, timeout=120) as client:
+    with Client(url, api_key=KEY, timeout=120) as client:
         remote = client.predict(scene.frame, **options)
+    # the API key holds behind Serve's proxy as it does on the plain server
+    assert httpx.get(f"{url}/v1/models", timeout=30).status_code == 401
+    assert httpx.get(f"{url}/healthz", timeout=30).status_code == 200
     _, pipeline = load_pipeline(Settings())
     local = pipeline.predict(scene.frame, PredictOptions(**options))
 
@@ -193,21 +199,30 @@ def test_a_killed_replica_is_replaced_and_later_requests_succeed(served) -> None
     for _ in range(3):
         r = post_frame(url, frame, timeout=120)
         assert r.status_code == 200, r.text
-    metrics = httpx.get(f"{url}/metrics", timeout=30).text
+    metrics = httpx.get(f"{url}/metrics", headers=AUTH, timeout=30).text
     assert "warpgrasp_replica_info{" in metrics  # each replica says whose figures these are
 
 
 def test_ray_replay_writes_what_the_in_process_replay_writes(cluster, tmp_path) -> None:  # type: ignore[no-untyped-def]
     frames = tmp_path / "frames"
     make_frames(frames, 3)
+    broken = frames / "f03"
+    broken.mkdir()
+    (broken / "camera.json").write_text((frames / "f00" / "camera.json").read_text())
+    (broken / "color.png").write_bytes((frames / "f00" / "color.png").read_bytes()[:200])
+    (broken / "depth.png").write_bytes((frames / "f00" / "depth.png").read_bytes())
     args = [str(frames), "--classes", CLASSES, "--no-views"]
-    assert main(["replay", *args, "--out", str(tmp_path / "local")]) == 0
+    assert main(["replay", *args, "--out", str(tmp_path / "local")]) == 1  # f03 failed
     assert main(["replay", *args, "--out", str(tmp_path / "ray"), "--ray", cluster.address,
-                 "--workers", "2"]) == 0  # fmt: skip
+                 "--workers", "2"]) == 1  # fmt: skip
     local = {ln["frame_id"]: ln for ln in lines(tmp_path / "local")}
     remote = {ln["frame_id"]: ln for ln in lines(tmp_path / "ray")}
-    assert sorted(remote) == sorted(local) == ["f00", "f01", "f02"]
+    assert sorted(remote) == sorted(local) == ["f00", "f01", "f02", "f03"]
+    assert remote["f03"]["status"] == local["f03"]["status"] == "error"
+    assert remote["f03"]["error"] == local["f03"]["error"]  # the same message, from a worker
     for fid, ln in remote.items():
+        if fid == "f03":
+            continue
         a, b = ln["result"]["objects"], local[fid]["result"]["objects"]
         assert [o["label"] for o in a] == [o["label"] for o in b]
         for oa, ob in zip(a, b, strict=True):
@@ -218,35 +233,48 @@ def test_ray_replay_writes_what_the_in_process_replay_writes(cluster, tmp_path) 
         for rel in ln["meshes"].values():
             assert (tmp_path / "ray" / rel).stat().st_size > 0
     summary = json.loads((tmp_path / "ray" / "summary.json").read_text())
-    assert summary["complete"] and summary["ok"] == 3 and summary["source"].startswith("ray ")
+    assert summary["complete"] and summary["ok"] == 3 and summary["errors"] == 1
+    assert summary["source"].startswith("ray ")
 
 
-def test_ray_replay_killed_halfway_and_rerun_records_every_frame_once(cluster, tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_ray_replay_interrupted_killed_and_rerun_records_every_frame_once(
+    cluster, tmp_path
+) -> None:  # type: ignore[no-untyped-def]
+    """Ctrl-C lets the frame in flight finish and exits 130 with an incomplete summary; a hard
+    kill after that loses at most the frames in flight; the rerun does the rest, once each."""
     frames = tmp_path / "frames"
     make_frames(frames, 6)
     out = tmp_path / "out"
+    results = out / "results.jsonl"
     cmd = [EXE, "replay", str(frames), "--out", str(out), "--classes", CLASSES, "--no-views",
            "--ray", cluster.address, "--workers", "1"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        results = out / "results.jsonl"
-        wait_until(
-            lambda: results.is_file() and len(results.read_text().splitlines()) >= 2,
-            120,
-            "two frames recorded",
-        )
-        proc.kill()  # SIGKILL: no clean-up at all
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+
+    def run_until(count: int, sig: int) -> int:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            wait_until(
+                lambda: results.is_file() and len(results.read_text().splitlines()) >= count,
+                120,
+                f"{count} frames recorded",
+            )
+            proc.send_signal(sig)
+            return proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+
+    assert run_until(1, signal.SIGINT) == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and not summary["complete"]
+    interrupted = [ln["frame_id"] for ln in lines(out)]
+    run_until(len(interrupted) + 1, signal.SIGKILL)  # no clean-up at all
     first = [ln["frame_id"] for ln in lines(out)]
-    assert 2 <= len(first) < 6
+    assert len(interrupted) < len(first) < 6
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     ids = [ln["frame_id"] for ln in lines(out)]
     assert sorted(ids) == [f"f{i:02d}" for i in range(6)]  # every frame, exactly once
-    assert ids[: len(first)] == first  # the first run's lines kept as they were
+    assert ids[: len(first)] == first  # the earlier runs' lines kept as they were
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and summary["this_run"]["skipped"] == len(first)
 

@@ -112,3 +112,41 @@ def test_awkward_ids_still_get_plain_distinct_names(frame_id) -> None:
     name = output_name(frame_id)
     assert name and not name.startswith(".") and "/" not in name
     assert name != output_name(frame_id + "x")
+
+
+def test_in_process_workers_each_run_a_pipeline_built_on_their_own_thread(
+    tmp_path, monkeypatch
+) -> None:
+    """`replay --workers N` in-process: each replay thread builds its own pipeline the first
+    time it runs a frame and runs every later frame on it (a pipeline run from another thread
+    than the one that built it ran every frame slower); the models are loaded once."""
+    import threading
+
+    import warpgrasp.pipelines.factory as factory
+    from warpgrasp.cli import _per_thread_predictor
+    from warpgrasp.settings import Settings
+
+    built: list[int] = []
+    ran: list[tuple[int, int]] = []  # (pipeline's build thread, thread that ran the frame)
+    loads: list[int] = []
+
+    class ThreadPipeline:
+        def __init__(self) -> None:
+            self.thread = threading.get_ident()
+            built.append(self.thread)
+
+        def predict(self, frame, options):  # type: ignore[no-untyped-def]
+            ran.append((self.thread, threading.get_ident()))
+            return stub_predict(frame, options)
+
+    monkeypatch.setattr(factory, "bundled_models", lambda: loads.append(1) or {})
+    monkeypatch.setattr(factory, "build_pipeline", lambda s, m, d: ThreadPipeline())
+    inp = tmp_path / "in"
+    for i in range(6):
+        save_frame(inp / f"f{i}", 10 + i)
+    fns = [_per_thread_predictor(Settings(), 2)] * 2
+    summary = Replay(inp, tmp_path / "out", fns, ReplayConfig(meshes="none", views=False)).run()
+    assert summary.ok == 6 and len(ran) == 6
+    assert all(build == run for build, run in ran)
+    assert 1 <= len(built) <= 2 and len(set(built)) == len(built)  # one per thread at most
+    assert loads == [1]

@@ -291,6 +291,37 @@ def _ray_replay_workers(args: argparse.Namespace, settings: Any, config: Any) ->
     return processors, f"ray {address or 'local'} ({args.workers} workers)"
 
 
+def _per_thread_predictor(settings: Any, workers: int) -> Any:
+    """A predict function that runs each replay thread's own pipeline, built on that thread the
+    first time it runs a frame: a pipeline built on one thread and run on another ran every
+    frame slower (measured on 8 rendered frames, one worker: 0.47 frames/s built on the main
+    thread, 0.85 built on the worker). The models load once, here; a missing backend fails
+    here too."""
+    import os
+    import threading
+
+    import torch
+
+    from .models.detectors.base import MissingBackendError
+    from .pipelines.factory import build_pipeline, bundled_models, check_backends
+
+    try:
+        check_backends(settings)
+    except MissingBackendError as exc:
+        raise CLIError(str(exc)) from None
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
+    models, device = bundled_models(), settings.resolved_device()
+    local = threading.local()
+
+    def predict(frame, options):  # type: ignore[no-untyped-def]
+        pipeline = getattr(local, "pipeline", None)
+        if pipeline is None:
+            pipeline = local.pipeline = build_pipeline(settings, models, device)
+        return pipeline.predict(frame, options)
+
+    return predict
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     import os
 
@@ -333,16 +364,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             processors, source = _ray_replay_workers(args, settings, config)
             fns = []
         else:
-            import torch
-
-            from .pipelines.factory import build_pipeline, bundled_models
-
-            torch.set_num_threads(max(1, (os.cpu_count() or 1) // args.workers))
-            models = bundled_models()
-            fns = [
-                build_pipeline(settings, models, settings.resolved_device()).predict
-                for _ in range(args.workers)
-            ]
+            fns = [_per_thread_predictor(settings, args.workers)] * args.workers
             source = "in-process"
     bar = tqdm(unit="frame", file=sys.stderr, dynamic_ncols=True)
 
@@ -516,6 +538,14 @@ def _serve_on_ray(args: argparse.Namespace, settings: Any) -> int:
             file=sys.stderr,
             flush=True,
         )
+        if not serving.proxy_answers(args.host, args.port):
+            print(
+                f"warpgrasp: warning: nothing answers at {args.host}:{args.port}: Serve already "
+                "ran on this cluster with other HTTP options (they are the first Serve's), or "
+                "the proxy is on another machine (the head)",
+                file=sys.stderr,
+                flush=True,
+            )
         stop.wait()
     finally:
         try:

@@ -145,3 +145,14 @@ def start(settings: Settings, options: ServeOptions) -> None:
         },
     )
     serve.run(deployment_app(settings, options), name=APP_NAME, route_prefix="/", blocking=False)
+
+
+def proxy_answers(host: str, port: int, timeout_s: float = 5.0) -> bool:
+    """Whether Serve's proxy answers at host:port (``/-/healthz``, the proxy's own route)."""
+    import httpx
+
+    target = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    try:
+        return httpx.get(f"http://{target}:{port}/-/healthz", timeout=timeout_s).status_code == 200
+    except httpx.HTTPError:
+        return False
