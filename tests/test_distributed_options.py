@@ -107,3 +107,22 @@ def test_a_replay_needs_a_predictor_or_a_processor(tmp_path: Path) -> None:
 
     with pytest.raises(ReplayError, match="at least one predictor"):
         Replay(tmp_path, tmp_path / "out", [])
+
+
+@pytest.mark.parametrize("command", ["serve", "replay"])
+def test_without_ray_the_ray_commands_say_how_to_install_it(
+    command, tmp_path, monkeypatch, capsys
+) -> None:  # type: ignore[no-untyped-def]
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    monkeypatch.setenv("WARPGRASP_DEMONSTRATIONS_DIR", str(tmp_path / "demos"))
+    from tests.test_replay import make_frames
+
+    if command == "replay":
+        make_frames(tmp_path / "in", 1)
+        argv = ["replay", str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--ray"]
+    else:
+        argv = ["serve", "--ray"]
+    assert main(argv) == 2
+    assert "pip install 'warpgrasp[ray]'" in capsys.readouterr().err

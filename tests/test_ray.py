@@ -153,8 +153,15 @@ def test_serve_round_trip_equals_in_process_answer(served) -> None:  # type: ign
     # the API key holds behind Serve's proxy as it does on the plain server
     assert httpx.get(f"{url}/v1/models", timeout=30).status_code == 401
     assert httpx.get(f"{url}/healthz", timeout=30).status_code == 200
-    _, pipeline = load_pipeline(Settings())
-    local = pipeline.predict(scene.frame, PredictOptions(**options))
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a one-CPU replica (see the replay test below)
+    try:
+        _, pipeline = load_pipeline(Settings())
+        local = pipeline.predict(scene.frame, PredictOptions(**options))
+    finally:
+        torch.set_num_threads(threads)
 
     assert [o.label for o in remote.objects] == [o.label for o in local.objects]
     assert len(remote.objects) == 2
@@ -203,37 +210,60 @@ def test_a_killed_replica_is_replaced_and_later_requests_succeed(served) -> None
     assert "warpgrasp_replica_info{" in metrics  # each replica says whose figures these are
 
 
-def test_ray_replay_writes_what_the_in_process_replay_writes(cluster, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    frames = tmp_path / "frames"
-    make_frames(frames, 3)
-    broken = frames / "f03"
+def replay_input(folder: Path, shared: Path | None) -> list[str]:
+    """The frames both replays get: the real frames of ../shared/data/frames (rendered ones
+    where it is absent) and one whose color PNG is cut short."""
+    if shared is not None:
+        names = ["tabletop_00", "tabletop_04", "tabletop_07"]
+        folder.mkdir()
+        for n in names:
+            (folder / n).symlink_to(shared / "frames" / n, target_is_directory=True)
+    else:
+        make_frames(folder, 3)
+        names = ["f00", "f01", "f02"]
+    broken = folder / "zz_broken"
     broken.mkdir()
-    (broken / "camera.json").write_text((frames / "f00" / "camera.json").read_text())
-    (broken / "color.png").write_bytes((frames / "f00" / "color.png").read_bytes()[:200])
-    (broken / "depth.png").write_bytes((frames / "f00" / "depth.png").read_bytes())
-    args = [str(frames), "--classes", CLASSES, "--no-views"]
-    assert main(["replay", *args, "--out", str(tmp_path / "local")]) == 1  # f03 failed
+    first = folder / names[0]
+    (broken / "camera.json").write_text((first / "camera.json").read_text())
+    (broken / "color.png").write_bytes((first / "color.png").read_bytes()[:200])
+    (broken / "depth.png").write_bytes((first / "depth.png").read_bytes())
+    return names
+
+
+def test_ray_replay_writes_what_the_in_process_replay_writes(cluster, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from tests.conftest import SHARED_DATA
+
+    shared = SHARED_DATA if (SHARED_DATA / "frames" / "tabletop_00").is_dir() else None
+    frames = tmp_path / "frames"
+    names = replay_input(frames, shared)
+    args = [str(frames), "--no-views"] + ([] if shared else ["--classes", CLASSES])
+    # in-process with two workers runs torch on one thread each, as the Ray workers do: on
+    # real frames an object near a naming threshold can be named differently on two threads
+    # (measured: tabletop_04's third object 'box' on two threads, 'unknown' on one)
+    assert main(["replay", *args, "--out", str(tmp_path / "local"), "--workers", "2"]) == 1
     assert main(["replay", *args, "--out", str(tmp_path / "ray"), "--ray", cluster.address,
                  "--workers", "2"]) == 1  # fmt: skip
     local = {ln["frame_id"]: ln for ln in lines(tmp_path / "local")}
     remote = {ln["frame_id"]: ln for ln in lines(tmp_path / "ray")}
-    assert sorted(remote) == sorted(local) == ["f00", "f01", "f02", "f03"]
-    assert remote["f03"]["status"] == local["f03"]["status"] == "error"
-    assert remote["f03"]["error"] == local["f03"]["error"]  # the same message, from a worker
-    for fid, ln in remote.items():
-        if fid == "f03":
-            continue
-        a, b = ln["result"]["objects"], local[fid]["result"]["objects"]
-        assert [o["label"] for o in a] == [o["label"] for o in b]
+    assert sorted(remote) == sorted(local) == [*names, "zz_broken"]
+    assert remote["zz_broken"]["status"] == local["zz_broken"]["status"] == "error"
+    assert remote["zz_broken"]["error"] == local["zz_broken"]["error"]  # same, from a worker
+    objects = 0
+    for fid in names:
+        a, b = remote[fid]["result"]["objects"], local[fid]["result"]["objects"]
+        assert [o["label"] for o in a] == [o["label"] for o in b], fid
+        objects += len(a)
         for oa, ob in zip(a, b, strict=True):
             ta = np.array(oa["pose"]["matrix"])[:3, 3]
             tb = np.array(ob["pose"]["matrix"])[:3, 3]
-            assert np.linalg.norm(ta - tb) < 1e-3
+            assert np.linalg.norm(ta - tb) < 1e-3, fid  # 1 mm
         # the workers wrote the meshes the line names, into OUT
-        for rel in ln["meshes"].values():
+        assert len(remote[fid]["meshes"]) == len(a)
+        for rel in remote[fid]["meshes"].values():
             assert (tmp_path / "ray" / rel).stat().st_size > 0
+    assert objects >= 2 * len(names)
     summary = json.loads((tmp_path / "ray" / "summary.json").read_text())
-    assert summary["complete"] and summary["ok"] == 3 and summary["errors"] == 1
+    assert summary["complete"] and summary["ok"] == len(names) and summary["errors"] == 1
     assert summary["source"].startswith("ray ")
 
 
