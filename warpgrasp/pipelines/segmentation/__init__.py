@@ -8,6 +8,7 @@ touching ones). Its parts, in order:
 - ``proposals``: regions of what stands on the table, cut along those boundaries;
 - ``merging``: parts of one object joined (a bowl's inside, a mug's handle);
 - ``verification``: only what stands on the table, or rests on what does, is an object;
+- ``occlusion``: the pieces of one object that another hides the middle of, joined;
 - ``metrics``: the unseen-object segmentation protocol, for the benchmarks and tests.
 """
 
@@ -21,6 +22,7 @@ from ...frames import RGBDFrame
 from ..tabletop import SupportPlane, TabletopConfig, find_support_plane, flat_objects
 from .boundaries import concave_bend, depth_steps
 from .merging import MergeConfig, merge_parts, relabel_like
+from .occlusion import OcclusionConfig, join_occluded
 from .proposals import fill_enclosed, grow_regions, seed_regions
 from .support import find_work_surface
 from .surface import organised_points, pixel_baseline, smooth_depth
@@ -32,6 +34,7 @@ class ClutterConfig:
     table: TabletopConfig = field(default_factory=TabletopConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
     smooth_px: int = 5  # median window before the boundary cues
     crease_baseline_m: float = 0.01  # the bend is measured over this much surface
     crease_deg: float = 35.0  # a concave bend sharper than this separates two objects
@@ -143,6 +146,7 @@ def _segment(
     )
     labels = relabel_like(labels, joined)
     masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)
+    masks = join_occluded(masks, raw, height, surface.planar, frame.color, config.occlusion)
     # objects lying flat, found by colour as the tabletop segmenter finds them
     valid = np.flatnonzero(np.isfinite(height.ravel()))
     flat = flat_objects(
