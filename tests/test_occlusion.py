@@ -12,7 +12,7 @@ from warpgrasp.pipelines.segmentation.occlusion import join_occluded
 H, W = 120, 160
 
 
-def scene(front_z: float = 0.6, right_top: float = 0.05, gap: bool = True):  # type: ignore[no-untyped-def]
+def scene(front_z: float = 0.6, right_top: float = 0.05, gap: bool = True, front_base: float = 0.0):  # type: ignore[no-untyped-def]
     """Left and right pieces of a box at 0.8 m (tops at 5 cm), a standing box between them at
     ``front_z``; planar = pixel position in metres (1 px = 2 mm)."""
     left = np.zeros((H, W), bool)
@@ -30,7 +30,7 @@ def scene(front_z: float = 0.6, right_top: float = 0.05, gap: bool = True):  # t
     height = np.full((H, W), np.nan)
     height[left] = 0.05
     height[right] = right_top
-    height[front] = 0.15
+    height[20:100, 60:100] = np.linspace(0.15, front_base, 80)[:, None]  # its base at the bottom
     yy, xx = np.mgrid[0:H, 0:W] * 0.002
     planar = np.dstack([xx, yy])
     color = np.zeros((H, W, 3), np.uint8)
@@ -54,6 +54,7 @@ def test_the_two_pieces_of_a_hidden_box_are_joined() -> None:
         ({"right_top": 0.08}, "tops 3 cm apart: two objects"),
         ({"front_z": 0.9}, "the middle object is behind the pieces, not hiding them"),
         ({"front_z": 0.79}, "the middle object is level with them, not in front"),
+        ({"front_base": 0.05}, "the middle object stands on one of them"),
     ],
 )
 def test_pieces_that_are_not_one_hidden_object_stay_apart(change, why) -> None:  # type: ignore[no-untyped-def]

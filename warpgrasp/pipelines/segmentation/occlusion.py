@@ -1,7 +1,9 @@
 """Joining the pieces of one object that another hides the middle of: a box lying behind a
 standing box shows as two pieces, one either side of it. Two pieces are one object when the
-object between them is in front of both at their borders with it, the line between them runs
-across that object, and their tops stand at one height over the table (two objects either side
+object between them is in front of both at their borders with it and reaches down past their
+tops (it stands before them, not on one of them: a cup on a box beside another box of that
+height, in our synthetic clutter), the line between them runs across that object, and their
+tops stand at one height over the table (two objects either side
 of a third rarely do to within a centimetre; on OSD's learn scenes the one pair of different
 objects at one height was behind nothing, and the pieces of one object stood within 4 mm)."""
 
@@ -79,12 +81,28 @@ def join_occluded(
     if n < 3:
         return masks
     band = max(1, round(config.band_px * masks[0].shape[1] / 640))
+    # everything below happens in the box around the objects (it took 70 ms a frame on the
+    # whole of tabletop_00's, 32-41 ms in the box)
+    ys, xs = np.nonzero(np.logical_or.reduce(masks))
+    pad = 3 * band + 1
+    box = (
+        slice(max(0, ys.min() - pad), ys.max() + pad + 1),
+        slice(max(0, xs.min() - pad), xs.max() + pad + 1),
+    )
+    full = masks
+    masks = [m[box] for m in masks]
+    points, height, planar, color = points[box], height[box], planar[box], color[box]
     z = points[..., 2]
     grown = [ndimage.binary_dilation(m, iterations=band) for m in masks]
     with np.errstate(invalid="ignore"):
+        known = [np.isfinite(height[m]).any() for m in masks]
         tops = [
-            float(np.nanpercentile(height[m], 90)) if np.isfinite(height[m]).any() else np.nan
-            for m in masks
+            float(np.nanpercentile(height[m], 90)) if k else np.nan
+            for m, k in zip(masks, known, strict=True)
+        ]
+        bases = [
+            float(np.nanpercentile(height[m], 5)) if k else np.nan
+            for m, k in zip(masks, known, strict=True)
         ]
     parent = list(range(n))
 
@@ -102,6 +120,8 @@ def join_occluded(
                     continue  # already one, or touching: the merging stage's question
                 if not abs(tops[a] - tops[b]) <= config.max_top_difference_m:
                     continue
+                if not bases[c] <= min(tops[a], tops[b]) - config.min_step_m:
+                    continue  # it stands on one of them
                 colour = np.linalg.norm(
                     chromaticity(color, masks[a]) - chromaticity(color, masks[b])
                 )
@@ -121,6 +141,6 @@ def join_occluded(
     for i in range(n):
         groups.setdefault(root(i), []).append(i)
     if len(groups) == n:
-        return masks
-    joined = [np.logical_or.reduce([masks[i] for i in g]) for g in groups.values()]
+        return full
+    joined = [np.logical_or.reduce([full[i] for i in g]) for g in groups.values()]
     return sorted(joined, key=lambda m: -int(m.sum()))
