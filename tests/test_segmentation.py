@@ -26,7 +26,7 @@ from warpgrasp.pipelines.segmentation.metrics import (
 from warpgrasp.pipelines.segmentation.proposals import fill_enclosed, grow_regions, seed_regions
 from warpgrasp.pipelines.segmentation.surface import organised_points
 from warpgrasp.pipelines.tabletop import segment_tabletop
-from warpgrasp.synthetic import clutter_scene
+from warpgrasp.synthetic import clutter_scene, tabletop_scene
 
 CAM = CameraIntrinsics(200, 100, 300.0, 300.0, 100.0, 50.0, 0.001)
 
@@ -371,3 +371,21 @@ def test_ray_casting_renders_what_splatting_does() -> None:
     assert np.median(dz) <= 0.002  # measured 1 mm, the depth unit
     with pytest.raises(ValueError, match="method"):
         render(objects, D435_640, pose, np.random.default_rng(1), method="pathtrace")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_on_a_spaced_table_every_object_is_one_whole_mask(seed: int) -> None:
+    """Spaced-out objects (the tabletop segmenter's home ground): each one mask, covering the
+    whole visible object, a mug's or cup's inner wall over its rim included (measured IoU
+    0.85-0.97 on these seeds; a mug's inner wall cut by creases on all sides was left out,
+    0.77, before the merged objects took back the pixels above the table near them)."""
+    from warpgrasp.pipelines.perception import Perception
+
+    cats = ["mug", "box", "bottle", "bowl", "cup"]
+    scene = tabletop_scene(cats, seed=seed, distance=0.85)
+    res = Perception(default_segmenter="clutter")(scene.frame)
+    assert len(res.objects) == len(cats)
+    for k, cat in enumerate(cats):
+        truth = scene.masks == k
+        best = max((o.mask & truth).sum() / (o.mask | truth).sum() for o in res.objects)
+        assert best > 0.8, (cat, best)

@@ -42,6 +42,7 @@ class ClutterConfig:
     step_min_m: float = 0.01
     seed_erode_px: int = 2  # seeds shrink by this much before labelling (640x480)
     grow_px: float = 6.0  # cut lines and missing pixels join a region this close (640x480)
+    refill_reach: float = 3.0  # after merging, pixels above the table this many reaches away
     # wider frames are segmented at every n-th pixel, n making them at most this wide: the cues
     # need no more (measured on the 1280x720 frames, real and rendered: see bench/segmentation)
     max_width_px: int = 640
@@ -145,6 +146,9 @@ def _segment(
         core=grown,
     )
     labels = relabel_like(labels, joined)
+    # whole objects now: what they still miss of themselves above the table (a cup's inner
+    # wall beside the rim, cut by creases on every side and out of the first reach) is theirs
+    labels = grow_regions(labels, area, config.refill_reach * reach)
     masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)
     masks = join_occluded(masks, raw, height, surface.planar, frame.color, config.occlusion)
     # objects lying flat, found by colour as the tabletop segmenter finds them
