@@ -190,6 +190,8 @@ def test_overload_is_answered_with_503_and_retry_after_only(served) -> None:  # 
     for r in responses:
         if r.status_code == 503:
             assert int(r.headers["retry-after"]) >= 1
+            # Serve's own refusal: a plain-text message (the SDK shows it as the error's detail)
+            assert r.headers["content-type"].startswith("text/plain") and r.text.strip()
 
 
 def test_a_killed_replica_is_replaced_and_later_requests_succeed(served) -> None:  # type: ignore[no-untyped-def]
