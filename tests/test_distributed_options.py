@@ -126,3 +126,14 @@ def test_without_ray_the_ray_commands_say_how_to_install_it(
         argv = ["serve", "--ray"]
     assert main(argv) == 2
     assert "pip install 'warpgrasp[ray]'" in capsys.readouterr().err
+
+
+def test_serve_ray_on_a_port_in_use_says_so_before_starting_ray(capsys) -> None:  # type: ignore[no-untyped-def]
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["serve", "--ray", "--port", str(port)]) == 2
+    assert f"--port {port}: 127.0.0.1:{port} is already in use" in capsys.readouterr().err

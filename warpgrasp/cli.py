@@ -517,6 +517,9 @@ def _serve_on_ray(args: argparse.Namespace, settings: Any) -> int:
             host=args.host,
             port=args.port,
         )
+        if args.address is None and not serving.port_free(args.host, args.port):
+            # the local proxy would fail to bind after Ray had started (a traceback, 10 s on)
+            raise CLIError(f"--port {args.port}: {args.host}:{args.port} is already in use")
         ray = connect(args.address)
     except (ValueError, MissingBackendError) as exc:
         raise CLIError(str(exc)) from None
@@ -526,7 +529,11 @@ def _serve_on_ray(args: argparse.Namespace, settings: Any) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        serving.start(settings, options)
+        try:
+            serving.start(settings, options)
+        except Exception as exc:  # Ray's errors wrap the cause in pages of remote traceback
+            cause = str(exc).strip().splitlines()[-1] if str(exc).strip() else repr(exc)
+            raise CLIError(f"Ray Serve did not start: {cause}") from None
         shape = (
             f"autoscaling {options.autoscale[0]}-{options.autoscale[1]} replicas"
             if options.autoscale

@@ -156,3 +156,18 @@ def proxy_answers(host: str, port: int, timeout_s: float = 5.0) -> bool:
         return httpx.get(f"http://{target}:{port}/-/healthz", timeout=timeout_s).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+def port_free(host: str, port: int) -> bool:
+    """Whether ``host:port`` can be bound here now (the local proxy's address)."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as sock:
+        # as a server binds: a port a closed server left in TIME_WAIT is free, a listening one not
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
