@@ -303,6 +303,9 @@ def test_a_small_feature_of_its_wholes_colour_rising_from_its_top_joins_it() -> 
     assert _stud_on_a_brick((120, 140, 40), 0.05).max() == 2  # another colour (0.074 away)
 
 
+STACKED = ("soup can", "spam tin", "eraser on the red container", "red container under the eraser")
+
+
 @pytest.mark.shared_data
 @pytest.mark.slow
 def test_real_annotated_frames(shared_data: Path) -> None:
@@ -319,12 +322,15 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         spurious += s.spurious
         if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
             assert s.spurious == 0, s.spurious
+        for j, o in enumerate(objs):  # stacked: the soup can on the spam tin, the eraser on
+            if o["what"] in STACKED:  # its container, each alone in its mask
+                assert j in s.alone_ids, (name, o["what"])
         for j, o in enumerate(objs):
             if "bowl" in o["ok"]:  # a bowl's middle pixel is inside its own mask
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
-    assert alone >= 34, alone  # measured 36 of 43 (the tabletop segmenter: 22)
-    assert spurious <= 14, spurious  # measured 11 over the six frames (13 before this session)
+    assert alone >= 38, alone  # measured 40 of 43 (36 before the stacking split; tabletop: 22)
+    assert spurious <= 14, spurious  # measured 11 over the six frames
 
 
 @pytest.mark.shared_data

@@ -7,6 +7,7 @@ touching ones). Its parts, in order:
   (depth steps, concave creases);
 - ``proposals``: regions of what stands on the table, cut along those boundaries;
 - ``merging``: parts of one object joined (a bowl's inside, a mug's handle);
+- ``stacking``: an object standing on another, left joined to it, split at its support face;
 - ``verification``: only what stands on the table, or rests on what does, is an object;
 - ``occlusion``: the pieces of one object that another hides the middle of, joined;
 - ``metrics``: the unseen-object segmentation protocol, for the benchmarks and tests.
@@ -24,6 +25,7 @@ from .boundaries import concave_bend, depth_steps
 from .merging import MergeConfig, merge_parts, relabel_like
 from .occlusion import OcclusionConfig, join_occluded
 from .proposals import fill_enclosed, grow_regions, seed_regions
+from .stacking import StackingConfig, split_stacked
 from .support import find_work_surface
 from .surface import organised_points, pixel_baseline, smooth_depth
 from .verification import VerifyConfig, verify_objects
@@ -35,6 +37,7 @@ class ClutterConfig:
     merge: MergeConfig = field(default_factory=MergeConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
+    stacking: StackingConfig = field(default_factory=StackingConfig)
     smooth_px: int = 5  # median window before the boundary cues
     crease_baseline_m: float = 0.01  # the bend is measured over this much surface
     crease_deg: float = 35.0  # a concave bend sharper than this separates two objects
@@ -149,6 +152,7 @@ def _segment(
     # whole objects now: what they still miss of themselves above the table (a cup's inner
     # wall beside the rim, cut by creases on every side and out of the first reach) is theirs
     labels = grow_regions(labels, area, config.refill_reach * reach)
+    labels = split_stacked(labels, height, surface.planar, config.stacking, px)
     masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)
     masks = join_occluded(masks, raw, height, surface.planar, frame.color, config.occlusion)
     # objects lying flat, found by colour as the tabletop segmenter finds them

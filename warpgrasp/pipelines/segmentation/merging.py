@@ -117,17 +117,24 @@ def same_colour(
 
 def within_footprint(part_xy: np.ndarray, whole_xy: np.ndarray, margin: float) -> float:
     """The share of ``part_xy`` (P, 2, on the table) inside the convex hull of ``whole_xy``
-    (W, 2) grown by about ``margin`` (its vertices pushed out from its centre)."""
+    (W, 2) grown by about ``margin`` (see :func:`inside_footprint`)."""
+    return float(inside_footprint(part_xy, whole_xy, margin).mean())
+
+
+def inside_footprint(points: np.ndarray, footprint: np.ndarray, margin: float) -> np.ndarray:
+    """Which of ``points`` (P, 2) lie inside the convex hull of ``footprint`` (F, 2) grown by
+    about ``margin`` (its vertices pushed out from its centre): (P,) bool, all False when the
+    footprint has no area."""
     from scipy.spatial import ConvexHull, Delaunay, QhullError
 
     try:
-        verts = whole_xy[ConvexHull(whole_xy).vertices]
+        verts = footprint[ConvexHull(footprint).vertices]
     except (QhullError, ValueError):
-        return 0.0
+        return np.zeros(len(points), dtype=bool)
     centre = verts.mean(0)
     radius = np.linalg.norm(verts - centre, axis=1, keepdims=True)
     grown = centre + (verts - centre) * (1.0 + margin / np.maximum(radius, 1e-6))
-    return float((Delaunay(grown).find_simplex(part_xy) >= 0).mean())
+    return Delaunay(grown).find_simplex(points) >= 0
 
 
 def within_round(
