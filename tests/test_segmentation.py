@@ -322,6 +322,8 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         spurious += s.spurious
         if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
             assert s.spurious == 0, s.spurious
+        if name == "bin_sequence/000":  # the shadow line where the bin's floor meets its wall
+            assert s.spurious <= 2, s.spurious  # is no object (measured 2: a toy's parts)
         for j, o in enumerate(objs):  # stacked: the soup can on the spam tin, the eraser on
             if o["what"] in STACKED:  # its container, each alone in its mask
                 assert j in s.alone_ids, (name, o["what"])
@@ -330,7 +332,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 38, alone  # measured 40 of 43 (36 before the stacking split; tabletop: 22)
-    assert spurious <= 14, spurious  # measured 11 over the six frames
+    assert spurious <= 12, spurious  # measured 10 over the six frames
 
 
 @pytest.mark.shared_data

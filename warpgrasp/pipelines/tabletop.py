@@ -378,8 +378,12 @@ def flat_objects(
             region, iterations=2
         )
         around = hc[ring & tc]
-        if len(around) < max(20, 0.6 * ring.sum()):
-            continue  # not lying on the table but at its edge (the floor beyond, a border)
+        if len(around) < max(20, 0.8 * ring.sum()):
+            # not lying on the table but at its edge (the floor beyond, a border, the line
+            # where a bin's floor meets its wall). Measured on the real frames, the share of
+            # the ring on the table: candidates out on the table 0.83-1.0, bin_sequence/000's
+            # floor-wall line 0.72, strips along the table's or the image's border 0.37-0.65
+            continue
         rise = float(np.median(hk) - np.median(around))
         if rise >= config.flat_min_rise_m and np.percentile(hk, 95) < config.low_object_m:
             mask = np.zeros((h, w), dtype=bool)
