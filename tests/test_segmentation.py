@@ -332,7 +332,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 38, alone  # measured 40 of 43 (36 before the stacking split; tabletop: 22)
-    assert spurious <= 12, spurious  # measured 10 over the six frames
+    assert spurious <= 11, spurious  # measured 9 over the six frames
 
 
 @pytest.mark.shared_data
@@ -397,3 +397,24 @@ def test_on_a_spaced_table_every_object_is_one_whole_mask(seed: int) -> None:
         truth = scene.masks == k
         best = max((o.mask & truth).sum() / (o.mask | truth).sum() for o in res.objects)
         assert best > 0.8, (cat, best)
+
+
+def test_a_flat_piece_under_an_object_is_its_base_and_one_beside_it_is_an_object() -> None:
+    from warpgrasp.pipelines.segmentation.merging import join_flat_bases
+
+    def rect(r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+        m = np.zeros((120, 160), dtype=bool)
+        m[r0:r1, c0:c1] = True
+        return m
+
+    bowl = rect(20, 60, 40, 100)
+    foot = rect(66, 72, 50, 90)  # 6 px under it, within its columns: its foot
+    marker = rect(50, 56, 105, 150)  # lying beside it, out past its columns
+    far = rect(100, 110, 10, 30)  # touching nothing
+    masks = [bowl.copy()]
+    left = join_flat_bases([foot, marker, far], masks, 1.0)
+    assert len(left) == 2 and (left[0] == marker).all() and (left[1] == far).all()
+    assert (masks[0] == (bowl | foot)).all()
+    above = rect(6, 14, 50, 90)  # above it in the image: behind it, another object
+    masks = [bowl.copy()]
+    assert len(join_flat_bases([above], masks, 1.0)) == 1 and (masks[0] == bowl).all()

@@ -22,7 +22,7 @@ import numpy as np
 from ...frames import RGBDFrame
 from ..tabletop import SupportPlane, TabletopConfig, find_support_plane, flat_objects
 from .boundaries import concave_bend, depth_steps
-from .merging import MergeConfig, merge_parts, relabel_like
+from .merging import MergeConfig, join_flat_bases, merge_parts, relabel_like
 from .occlusion import OcclusionConfig, join_occluded
 from .proposals import fill_enclosed, grow_regions, seed_regions
 from .stacking import StackingConfig, split_stacked
@@ -166,4 +166,4 @@ def _segment(
         masks,
         config.table,
     )
-    return ClutterSegmentation(surface.plane, masks + flat)
+    return ClutterSegmentation(surface.plane, masks + join_flat_bases(flat, masks, px))

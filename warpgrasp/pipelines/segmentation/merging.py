@@ -281,3 +281,29 @@ def relabel_like(labels: np.ndarray, joined: np.ndarray) -> np.ndarray:
     on = labels > 0
     mapping[labels[on]] = joined[on]
     return renumber(mapping[labels])
+
+
+def join_flat_bases(flat: list[np.ndarray], masks: list[np.ndarray], px: float) -> list[np.ndarray]:
+    """The flat candidates that are not an object's own base: one that touches an object
+    found standing (within the margin the colour pass keeps from it, 8 px, and 4 more) and
+    lies under it, within its columns of the image, is that object's lowest part, too low over
+    the table for the height cue (a white bowl's foot in tabletop_02), and joins its mask (in
+    place). A marker lying beside a standing one reaches out past its columns: it stays its
+    own object. The others are returned."""
+    reach = round(12 * px)
+    out = []
+    for f in flat:
+        near = ndimage.binary_dilation(f, iterations=reach)
+        touch = [int((near & m).sum()) for m in masks]
+        if not touch or max(touch) == 0:
+            out.append(f)
+            continue
+        m = masks[int(np.argmax(touch))]  # the object it touches most
+        cols, mcols = np.flatnonzero(f.any(axis=0)), np.flatnonzero(m.any(axis=0))
+        within = np.mean((cols >= mcols.min()) & (cols <= mcols.max()))
+        below = np.median(np.nonzero(f)[0]) > np.median(np.nonzero(m)[0])
+        if within >= 0.9 and below:
+            m |= f
+        else:
+            out.append(f)
+    return out
