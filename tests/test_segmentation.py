@@ -332,7 +332,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 38, alone  # measured 40 of 43 (36 before the stacking split; tabletop: 22)
-    assert spurious <= 11, spurious  # measured 9 over the six frames
+    assert spurious <= 9, spurious  # measured 7 over the six frames
 
 
 @pytest.mark.shared_data
@@ -418,3 +418,29 @@ def test_a_flat_piece_under_an_object_is_its_base_and_one_beside_it_is_an_object
     above = rect(6, 14, 50, 90)  # above it in the image: behind it, another object
     masks = [bowl.copy()]
     assert len(join_flat_bases([above], masks, 1.0)) == 1 and (masks[0] == bowl).all()
+
+
+def test_convex_gain_is_small_for_one_convex_body_cut_in_two_and_large_for_a_step() -> None:
+    """A brick's surface cut across (a cap and its body, the two ends of one brick) is no more
+    concave joined than apart; a low box against a tall one meets it in a crease, and
+    together they are centimetres more concave."""
+    import trimesh
+
+    from warpgrasp.pipelines.segmentation.merging import convex_gain_m
+
+    def surface(extents, centre, n=3000):
+        mesh = trimesh.creation.box(extents=extents)
+        mesh.apply_translation(centre)
+        pts, _ = trimesh.sample.sample_surface_even(mesh, n, seed=0)
+        return pts
+
+    brick = surface([0.12, 0.04, 0.04], [0.0, 0.0, 0.02])
+    end = brick[:, 0] > 0.04
+    xy = {1: brick[~end, :2], 2: brick[end, :2]}
+    hs = {1: brick[~end, 2], 2: brick[end, 2]}
+    assert convex_gain_m(xy, hs, 2, 1) < 0.002  # measured 0
+    tall = surface([0.06, 0.06, 0.15], [0.0, 0.0, 0.075])
+    low = surface([0.06, 0.06, 0.03], [0.06, 0.0, 0.015])
+    xy = {1: tall[:, :2], 2: low[:, :2]}
+    hs = {1: tall[:, 2], 2: low[:, 2]}
+    assert convex_gain_m(xy, hs, 2, 1) > 0.008  # measured 17 mm

@@ -46,6 +46,14 @@ class MergeConfig:
     feature_share: float = 0.35
     feature_rise_m: float = 0.03
     feature_colour_distance: float = 0.03
+    # a small part that carries its whole's surface on convexly (a bottle's cap, a marker's
+    # cap, a toy's tip) joins it: together they are no more concave than each alone, within
+    # this much (measured on the real frames: caps and tips 1-3.2 mm, a marker standing in a
+    # mug 29 mm, a cup beside a can 21 mm)
+    cap_max_px: int = 1500  # at most this big (640x480)
+    cap_fraction: float = 0.5  # and at most this share of its whole
+    cap_concavity_m: float = 0.004
+    cap_colour_distance: float = 0.1  # and not far in colour (a marker lying by a box is)
     base_height_m: float = 0.02  # a region with pixels this low over the table stands there
     min_base_px: int = 10
 
@@ -193,6 +201,35 @@ def _lies_within(
     return within_footprint(planar[part], planar[whole], margin) >= share
 
 
+def concavity_m(points: np.ndarray, hull_of: np.ndarray) -> float:
+    """How deep (90th percentile, metres) ``points`` (N, 3) lie inside the convex hull of
+    ``hull_of`` (M, 3): 0 for the points of a convex surface, the depth of a dent for a
+    concave one."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = ConvexHull(hull_of)
+    except (QhullError, ValueError):
+        return 0.0
+    inside = -(points @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1)
+    return float(np.percentile(inside, 90))
+
+
+def convex_gain_m(
+    xy: dict[int, np.ndarray], hs: dict[int, np.ndarray], part: int, whole: int
+) -> float:
+    """How much more concave two regions are together than apart (metres, the worse of the
+    two), from their points along the table (``xy``) and heights (``hs``): about 0 when one
+    carries the other's surface on convexly (a cap on a bottle), centimetres when they meet
+    in a crease (a can beside a cup) or one stands in the other (a marker in a mug)."""
+    if len(hs[part]) < 10 or len(hs[whole]) < 10:
+        return np.inf
+    p = np.column_stack([xy[part], hs[part]])
+    w = np.column_stack([xy[whole], hs[whole]])
+    both = np.vstack([p, w])
+    return max(concavity_m(p, both) - concavity_m(p, p), concavity_m(w, both) - concavity_m(w, w))
+
+
 def merge_parts(
     labels: np.ndarray,
     color: np.ndarray,
@@ -212,6 +249,7 @@ def merge_parts(
     core = np.ones(labels.shape, dtype=bool) if core is None else core
     labels = labels.copy()
     small = config.min_object_px if min_object_px is None else min_object_px
+    px2 = small / config.min_object_px  # the image's pixel count over 640x480's
     with np.errstate(invalid="ignore"):
         low = (height < config.base_height_m) & over_table
     # rounds: every region joins at most one other per round, best candidates first, so a
@@ -255,6 +293,12 @@ def merge_parts(
                     core,
                 )
                 or _lies_within(part, whole, xy, hs, chroma, config)
+                or (
+                    areas[part] <= config.cap_fraction * areas[whole]
+                    and areas[part] <= config.cap_max_px * px2
+                    and np.linalg.norm(chroma[part] - chroma[whole]) <= config.cap_colour_distance
+                    and convex_gain_m(xy, hs, part, whole) <= config.cap_concavity_m
+                )
             ):
                 prio = 1.0 + border / 1e6
             else:
