@@ -1,7 +1,7 @@
 """The annotated real frames (REAL: ../shared/data/annotations.json, one pixel inside every
 object): objects alone in their mask, merged, missed, spurious masks and the perception time,
-per frame and in all, for the clutter segmenter (WARPGRASP_GEOMETRIC_SEGMENTER=clutter) and the
-tabletop segmenter (the default, the baseline) in the same run; and a picture of the masks on the cluttered frames.
+per frame and in all, for the clutter segmenter (the default) and the tabletop segmenter
+(WARPGRASP_GEOMETRIC_SEGMENTER=tabletop, the earlier default: the baseline) in the same run; and a picture of the masks on the cluttered frames.
 
     python bench/real_frames.py
 """
@@ -81,7 +81,7 @@ one annotated pixel per object. Alone: the smallest mask holding the object's pi
 4 px) holds no other annotated pixel; merged: it does; missed: no mask holds it; spurious: masks
 that hold no annotated pixel (a split-off part, a table patch). Masks are the objects
 `POST /predict` returns (after each object's cloud is cleaned). Perception time: the whole
-perception stage, second call. The baseline is the tabletop segmenter (the default), same run.
+perception stage, second call. The baseline is the tabletop segmenter (the earlier default), same run.
 
 {text}
 

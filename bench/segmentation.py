@@ -1,5 +1,5 @@
-"""Segmentation benchmark: the clutter segmenter (WARPGRASP_GEOMETRIC_SEGMENTER=clutter) against
-the tabletop segmenter (the default) as the baseline, in the same run, with the protocol of unseen-object
+"""Segmentation benchmark: the clutter segmenter (the default) against the tabletop segmenter
+(WARPGRASP_GEOMETRIC_SEGMENTER=tabletop, the earlier default) as the baseline, in the same run, with the protocol of unseen-object
 instance segmentation papers (overlap and boundary P/R/F after Hungarian matching, %75).
 
 - REAL: the 45 OSD "learn" scenes in ../shared/data/osd_learn (Kinect, per-object truth).
@@ -32,7 +32,7 @@ from warpgrasp.pipelines.segmentation.metrics import (
 from warpgrasp.pipelines.tabletop import segment_tabletop
 from warpgrasp.synthetic import D435_640, D435_1280, clutter_scene
 
-SEGMENTERS = {"clutter": segment_clutter, "tabletop (the default; baseline)": segment_tabletop}
+SEGMENTERS = {"clutter": segment_clutter, "tabletop (the earlier default; baseline)": segment_tabletop}
 CATEGORIES = ["mug", "box", "bottle", "bowl", "cup", "can", "box", "plate"]
 
 
@@ -126,7 +126,7 @@ F-measure; precision = matched true-positive pixels / predicted object pixels, r
 objects matched with F > 0.75; each averaged over frames. REAL rows are the OSD learn scenes
 (real Kinect frames, the judge); SYNTHETIC rows are our own rendered clutter (objects 0-1 cm
 apart, lying, stacked, overlapping in view; seeds 1000+), where we develop. The baseline is the
-tabletop segmenter (the default), in the same run. Times are the segmenter alone. Boundary F
+tabletop segmenter (the earlier default), in the same run. Times are the segmenter alone. Boundary F
 is lower than the baseline's on OSD: the clutter masks stop a few pixels short of an object's
 silhouette where the depth step marks it.
 

@@ -353,13 +353,14 @@ def test_the_setting_picks_the_segmenter_and_a_wrong_one_is_named() -> None:
     from warpgrasp.pipelines.factory import build_pipeline
     from warpgrasp.settings import Settings, SettingsError
 
-    settings = Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "clutter"})
-    pipeline = build_pipeline(settings, {})
-    assert pipeline.perception.default_segmenter == "clutter"
-    assert build_pipeline(Settings.from_env({}), {}).perception.default_segmenter == "tabletop"
+    pipeline = build_pipeline(Settings.from_env({}), {})
+    assert pipeline.perception.default_segmenter == "clutter"  # the default
+    settings = Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "tabletop"})
+    tabletop = build_pipeline(settings, {})
+    assert tabletop.perception.default_segmenter == "tabletop"
     scene = clutter_scene(["box", "can", "mug", "bottle"], seed=3)
     found = len(pipeline.perception(scene.frame).objects)
-    baseline = len(build_pipeline(Settings.from_env({}), {}).perception(scene.frame).objects)
+    baseline = len(tabletop.perception(scene.frame).objects)
     assert found > baseline  # measured: 3 of the 4 objects against 2
     with pytest.raises(SettingsError, match="GEOMETRIC_SEGMENTER"):
         Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "watershed"})

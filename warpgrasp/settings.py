@@ -26,7 +26,7 @@ class Settings(BaseModel):
     segmenter: Literal["none", "sam"] = "none"
     # the weight-free segmenter used when no detector is set: "tabletop" (DBSCAN above the
     # table) or "clutter" (boundary cues, for objects that touch, stack and hide each other)
-    geometric_segmenter: Literal["tabletop", "clutter"] = "tabletop"
+    geometric_segmenter: Literal["tabletop", "clutter"] = "clutter"
     device: Literal["auto", "cpu", "cuda"] = "auto"
     sam_checkpoint: Path | None = None
     sam_model_type: Literal["vit_h", "vit_l", "vit_b"] = "vit_h"

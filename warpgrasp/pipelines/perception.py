@@ -36,7 +36,7 @@ class Perception:
         segmenter: object | None = None,
         cloud_config: CloudConfig = CloudConfig(),
         tabletop_config: TabletopConfig = TabletopConfig(),
-        default_segmenter: str = "tabletop",
+        default_segmenter: str = "clutter",
         clutter_config: ClutterConfig = ClutterConfig(),
     ):
         if default_segmenter not in ("clutter", "tabletop"):
