@@ -32,7 +32,10 @@ from warpgrasp.pipelines.segmentation.metrics import (
 from warpgrasp.pipelines.tabletop import segment_tabletop
 from warpgrasp.synthetic import D435_640, D435_1280, clutter_scene
 
-SEGMENTERS = {"clutter": segment_clutter, "tabletop (the earlier default; baseline)": segment_tabletop}
+SEGMENTERS = {
+    "clutter": segment_clutter,
+    "tabletop (the earlier default; baseline)": segment_tabletop,
+}
 CATEGORIES = ["mug", "box", "bottle", "bowl", "cup", "can", "box", "plate"]
 
 

@@ -445,3 +445,27 @@ def test_convex_gain_is_small_for_one_convex_body_cut_in_two_and_large_for_a_ste
     xy = {1: tall[:, :2], 2: low[:, :2]}
     hs = {1: tall[:, 2], 2: low[:, 2]}
     assert convex_gain_m(xy, hs, 2, 1) > 0.008  # measured 17 mm
+
+
+def test_footprint_and_table_grid_membership_match_their_geometry() -> None:
+    """A square footprint grown by 1 cm holds a point 0.5 cm outside it and not one 2 cm out;
+    the table grid's points are found over it, and within a reach of it, in one pass the
+    same as in two."""
+    from warpgrasp.pipelines.segmentation.merging import inside_footprint
+    from warpgrasp.pipelines.tabletop import over_grid, over_grids
+
+    square = np.array([[0, 0], [0.1, 0], [0.1, 0.1], [0, 0.1], [0.05, 0.05]])
+    pts = np.array([[0.05, 0.05], [0.105, 0.05], [0.12, 0.05], [0.05, -0.02]])
+    assert inside_footprint(pts, square, 0.01).tolist() == [True, True, False, False]
+    assert not inside_footprint(pts, square[:2], 0.01).any()  # no area: nothing inside
+    grid = np.zeros((10, 10), dtype=bool)
+    grid[2:8, 2:8] = True
+    lo = np.array([0.0, 0.0])
+    probe = np.random.default_rng(0).uniform(-0.02, 0.12, (500, 2))
+    over, near = over_grids(grid, lo, probe, 0.01, (0.0, 0.02))
+    inner = (probe >= 0.02).all(1) & (probe < 0.08).all(1)  # the grid's cells 2..7
+    assert (over == inner).all() and (over_grid(grid, lo, probe, 0.01) == inner).all()
+    # within the reach: two cells more along either axis (at most), never farther
+    gap = np.maximum(np.maximum(0.02 - probe, probe - 0.08), 0.0)  # (P, 2) outside the cells
+    assert near[inner].all() and near[(gap.max(1) > 0) & (gap.sum(1) <= 0.01)].all()
+    assert not near[gap.max(1) > 0.03].any()

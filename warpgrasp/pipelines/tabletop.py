@@ -160,14 +160,30 @@ def over_grid(
 ) -> np.ndarray:
     """Which points (P, 2 in the table's plane) lie over the table grid, or within ``reach``
     of it (P,) bool."""
-    if reach > 0:
-        pad = int(np.ceil(reach / cell))
-        grid = ndimage.binary_dilation(np.pad(grid, pad), iterations=pad)
-        lo = lo - pad * cell
-    idx = np.floor((points_2d - lo) / cell).astype(int)
-    inside = (idx >= 0).all(1) & (idx < grid.shape).all(1)
-    out = np.zeros(len(points_2d), dtype=bool)
-    out[inside] = grid[idx[inside, 0], idx[inside, 1]]
+    return over_grids(grid, lo, points_2d, cell, (reach,))[0]
+
+
+def over_grids(
+    grid: np.ndarray,
+    lo: np.ndarray,
+    points_2d: np.ndarray,
+    cell: float,
+    reaches: tuple[float, ...],
+) -> list[np.ndarray]:
+    """:func:`over_grid` for several reaches at once: the points' cells are found once (on a
+    frame's 300,000 points that is most of the work)."""
+    pad = int(np.ceil(max(reaches) / cell)) if max(reaches) > 0 else 0
+    padded = np.pad(grid, pad)
+    idx = np.floor((points_2d - (lo - pad * cell)) / cell).astype(int)
+    inside = (idx >= 0).all(1) & (idx < padded.shape).all(1)
+    rows, cols = idx[inside, 0], idx[inside, 1]
+    out = []
+    for reach in reaches:
+        steps = int(np.ceil(reach / cell)) if reach > 0 else 0
+        g = ndimage.binary_dilation(padded, iterations=steps) if steps else padded
+        hit = np.zeros(len(points_2d), dtype=bool)
+        hit[inside] = g[rows, cols]
+        out.append(hit)
     return out
 
 

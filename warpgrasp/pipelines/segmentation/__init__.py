@@ -1,6 +1,6 @@
-"""A weight-free segmenter for cluttered tables (``WARPGRASP_GEOMETRIC_SEGMENTER=clutter``;
-the default is still the tabletop one, which splits fewer objects into parts but merges
-touching ones). Its parts, in order:
+"""A weight-free segmenter for cluttered tables, the default without a detector
+(``WARPGRASP_GEOMETRIC_SEGMENTER=tabletop`` picks the earlier DBSCAN split, which merges
+touching objects). Its parts, in order:
 
 - ``support``: the table's plane and how high each pixel stands above it;
 - ``surface`` and ``boundaries``: the frame as an organised surface, and where objects meet

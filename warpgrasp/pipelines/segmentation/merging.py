@@ -131,18 +131,16 @@ def within_footprint(part_xy: np.ndarray, whole_xy: np.ndarray, margin: float) -
 
 def inside_footprint(points: np.ndarray, footprint: np.ndarray, margin: float) -> np.ndarray:
     """Which of ``points`` (P, 2) lie inside the convex hull of ``footprint`` (F, 2) grown by
-    about ``margin`` (its vertices pushed out from its centre): (P,) bool, all False when the
-    footprint has no area."""
-    from scipy.spatial import ConvexHull, Delaunay, QhullError
+    ``margin`` (each edge pushed out): (P,) bool, all False when the footprint has no area.
+    Tested against the hull's half-planes (P x edges, vectorised): a Delaunay point location
+    took 25 ms a call on an object's footprint."""
+    from scipy.spatial import ConvexHull, QhullError
 
     try:
-        verts = footprint[ConvexHull(footprint).vertices]
+        eq = ConvexHull(footprint).equations  # (E, 3): unit normal n, offset c; inside n.x + c <= 0
     except (QhullError, ValueError):
         return np.zeros(len(points), dtype=bool)
-    centre = verts.mean(0)
-    radius = np.linalg.norm(verts - centre, axis=1, keepdims=True)
-    grown = centre + (verts - centre) * (1.0 + margin / np.maximum(radius, 1e-6))
-    return Delaunay(grown).find_simplex(points) >= 0
+    return np.all(points @ eq[:, :2].T + eq[:, 2] <= margin, axis=1)
 
 
 def within_round(
@@ -224,8 +222,9 @@ def convex_gain_m(
     in a crease (a can beside a cup) or one stands in the other (a marker in a mug)."""
     if len(hs[part]) < 10 or len(hs[whole]) < 10:
         return np.inf
-    p = np.column_stack([xy[part], hs[part]])
-    w = np.column_stack([xy[whole], hs[whole]])
+    # at most about 1,000 points a region: a hull's dents do not need more (3 ms a pair else)
+    p = np.column_stack([xy[part], hs[part]])[:: max(1, len(hs[part]) // 1000)]
+    w = np.column_stack([xy[whole], hs[whole]])[:: max(1, len(hs[whole]) // 1000)]
     both = np.vstack([p, w])
     return max(concavity_m(p, both) - concavity_m(p, p), concavity_m(w, both) - concavity_m(w, w))
 

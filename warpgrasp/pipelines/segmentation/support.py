@@ -12,7 +12,7 @@ from ..tabletop import (
     TabletopConfig,
     find_support_plane,
     height_noise_floor,
-    over_grid,
+    over_grids,
     plane_basis,
     table_region,
 )
@@ -50,9 +50,10 @@ def find_work_surface(
     is_table = np.abs(height[valid]) <= config.plane_threshold_m
     grid, lo = table_region(planar[is_table], config.table_cell_m, config.support_margin_m)
     over = np.zeros(h * w, dtype=bool)
-    over[valid] = over_grid(grid, lo, planar, config.table_cell_m)
     near = np.zeros(h * w, dtype=bool)
-    near[valid] = over_grid(grid, lo, planar, config.table_cell_m, config.object_reach_m)
+    over[valid], near[valid] = over_grids(
+        grid, lo, planar, config.table_cell_m, (0.0, config.object_reach_m)
+    )
     noise = height_noise_floor(np.nan_to_num(flat[:, 2]), config)
     along = np.full((h * w, 2), np.nan)
     along[valid] = planar
