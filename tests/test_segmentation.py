@@ -310,7 +310,7 @@ STACKED = ("soup can", "spam tin", "eraser on the red container", "red container
 @pytest.mark.slow
 def test_real_annotated_frames(shared_data: Path) -> None:
     ann = json.loads((shared_data / "annotations.json").read_text())
-    alone = objects = spurious = 0
+    alone = objects = spurious = missed = 0
     for name, objs in ann.items():
         if name.startswith("_"):
             continue
@@ -320,6 +320,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         alone += s.alone
         objects += s.objects
         spurious += s.spurious
+        missed += s.missed
         if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
             assert s.spurious == 0, s.spurious
         if name == "bin_sequence/000":  # the shadow line where the bin's floor meets its wall
@@ -331,8 +332,9 @@ def test_real_annotated_frames(shared_data: Path) -> None:
             if "bowl" in o["ok"]:  # a bowl's middle pixel is inside its own mask
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
-    assert alone >= 38, alone  # measured 40 of 43 (36 before the stacking split; tabletop: 22)
+    assert alone >= 39, alone  # measured 41 of 43 (36 before the stacking split; tabletop: 22)
     assert spurious <= 9, spurious  # measured 7 over the six frames
+    assert missed == 0, missed  # the marker lying by tabletop_06's coffee bag was, at 2.4 mm
 
 
 @pytest.mark.shared_data
@@ -408,17 +410,21 @@ def test_a_flat_piece_under_an_object_is_its_base_and_one_beside_it_is_an_object
         m[r0:r1, c0:c1] = True
         return m
 
+    color = np.full((120, 160, 3), 200, dtype=np.uint8)  # a white bowl on a white table
     bowl = rect(20, 60, 40, 100)
-    foot = rect(66, 72, 50, 90)  # 6 px under it, within its columns: its foot
+    foot = rect(66, 72, 50, 90)  # 6 px under it, within its columns, its colour: its foot
     marker = rect(50, 56, 105, 150)  # lying beside it, out past its columns
     far = rect(100, 110, 10, 30)  # touching nothing
     masks = [bowl.copy()]
-    left = join_flat_bases([foot, marker, far], masks, 1.0)
+    left = join_flat_bases([foot, marker, far], masks, color, 1.0)
     assert len(left) == 2 and (left[0] == marker).all() and (left[1] == far).all()
     assert (masks[0] == (bowl | foot)).all()
     above = rect(6, 14, 50, 90)  # above it in the image: behind it, another object
     masks = [bowl.copy()]
-    assert len(join_flat_bases([above], masks, 1.0)) == 1 and (masks[0] == bowl).all()
+    assert len(join_flat_bases([above], masks, color, 1.0)) == 1 and (masks[0] == bowl).all()
+    color[foot] = (40, 40, 160)  # a blue marker lying right under it: another object
+    masks = [bowl.copy()]
+    assert len(join_flat_bases([foot], masks, color, 1.0)) == 1 and (masks[0] == bowl).all()
 
 
 def test_convex_gain_is_small_for_one_convex_body_cut_in_two_and_large_for_a_step() -> None:

@@ -42,7 +42,7 @@ class TabletopConfig:
     split_min_fraction: float = 0.2  # an image-disconnected part this large becomes its own object
     # objects lying flat, found by colour (see flat_objects): their median depth this much
     # above the table around them, and this large
-    flat_min_rise_m: float = 0.0025
+    flat_min_rise_m: float = 0.002  # measured: a marker lying 1 m away, 2.4 mm over its ring
     flat_min_area_m2: float = 0.0004  # 4 cm²
     flat_max_area_m2: float = 0.06
     seed: int = 0

@@ -166,4 +166,4 @@ def _segment(
         masks,
         config.table,
     )
-    return ClutterSegmentation(surface.plane, masks + join_flat_bases(flat, masks, px))
+    return ClutterSegmentation(surface.plane, masks + join_flat_bases(flat, masks, frame.color, px))

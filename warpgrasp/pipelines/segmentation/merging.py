@@ -326,13 +326,21 @@ def relabel_like(labels: np.ndarray, joined: np.ndarray) -> np.ndarray:
     return renumber(mapping[labels])
 
 
-def join_flat_bases(flat: list[np.ndarray], masks: list[np.ndarray], px: float) -> list[np.ndarray]:
+def join_flat_bases(
+    flat: list[np.ndarray],
+    masks: list[np.ndarray],
+    color: np.ndarray,
+    px: float,
+    max_colour_distance: float = 0.05,
+) -> list[np.ndarray]:
     """The flat candidates that are not an object's own base: one that touches an object
-    found standing (within the margin the colour pass keeps from it, 8 px, and 4 more) and
-    lies under it, within its columns of the image, is that object's lowest part, too low over
-    the table for the height cue (a white bowl's foot in tabletop_02), and joins its mask (in
-    place). A marker lying beside a standing one reaches out past its columns: it stays its
-    own object. The others are returned."""
+    found standing (within the margin the colour pass keeps from it, 8 px, and 4 more), lies
+    under it within its columns of the image and is its colour (chromaticity within
+    ``max_colour_distance``) is that object's lowest part, too low over the table for the
+    height cue (a white bowl's foot in tabletop_02: 0.007 away), and joins its mask (in place).
+    A marker lying beside a standing one reaches out past its columns, and one lying in front
+    of a canister is another colour (0.20 away in tabletop_06): each stays its own object. The
+    others are returned."""
     reach = round(12 * px)
     out = []
     for f in flat:
@@ -345,7 +353,8 @@ def join_flat_bases(flat: list[np.ndarray], masks: list[np.ndarray], px: float) 
         cols, mcols = np.flatnonzero(f.any(axis=0)), np.flatnonzero(m.any(axis=0))
         within = np.mean((cols >= mcols.min()) & (cols <= mcols.max()))
         below = np.median(np.nonzero(f)[0]) > np.median(np.nonzero(m)[0])
-        if within >= 0.9 and below:
+        colour = np.linalg.norm(chromaticity(color, f) - chromaticity(color, m))
+        if within >= 0.9 and below and colour <= max_colour_distance:
             m |= f
         else:
             out.append(f)
