@@ -323,6 +323,8 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         missed += s.missed
         if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
             assert s.spurious == 0, s.spurious
+        if name in ("tabletop_04", "tabletop_06"):  # no table patch or chair edge: at most
+            assert s.spurious <= 1, (name, s.spurious)  # a brick's end, a marker in a mug
         if name == "bin_sequence/000":  # the shadow line where the bin's floor meets its wall
             assert s.spurious <= 2, s.spurious  # is no object (measured 2: a toy's parts)
         for j, o in enumerate(objs):  # stacked: the soup can on the spam tin, the eraser on
@@ -333,7 +335,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 39, alone  # measured 41 of 43 (36 before the stacking split; tabletop: 22)
-    assert spurious <= 9, spurious  # measured 7 over the six frames
+    assert spurious <= 7, spurious  # measured 5 over the six frames
     assert missed == 0, missed  # the marker lying by tabletop_06's coffee bag was, at 2.4 mm
 
 

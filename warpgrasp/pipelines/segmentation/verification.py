@@ -20,10 +20,17 @@ from .support import WorkSurface
 @dataclass(frozen=True)
 class VerifyConfig:
     """What the tabletop segmenter does not decide; the base, height and contrast thresholds
-    are the :class:`TabletopConfig`'s, shared by both segmenters."""
+    are the :class:`TabletopConfig`'s, shared by both segmenters, except the height under
+    which an object must differ from the table in colour."""
 
     rest_gap_m: float = 0.02  # a resting object's base is this close to its support's points
     max_extent_m: float = 0.6  # wider than this along the table: furniture, not an object
+    # an object lower than this must differ in colour from the table around it (RGB
+    # contrast at least the table config's min_contrast): measured on OSD learn and the
+    # annotated frames, every region 2-4 cm high was either an object with contrast 77-147
+    # or the table itself at 6.6-9.3 (a patch by tabletop_06's back edge, a chair's edge
+    # behind tabletop_04's table), which the tabletop segmenter's 2 cm let through
+    low_object_m: float = 0.04
 
 
 def _grown(box: tuple[slice, slice], pad: int, shape: tuple[int, ...]) -> tuple[slice, slice]:
@@ -76,7 +83,7 @@ def verify_objects(
             continue
         if _extent_along_table(pk, surface.plane.normal) > config.max_extent_m:
             continue
-        if top < table.low_object_m:
+        if top < config.low_object_m:
             mask = np.zeros(labels.shape, dtype=bool)
             mask[box] = labels[box] == k
             if colour_contrast(frame.color, mask) < table.min_contrast:
