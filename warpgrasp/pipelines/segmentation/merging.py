@@ -129,18 +129,27 @@ def within_footprint(part_xy: np.ndarray, whole_xy: np.ndarray, margin: float) -
     return float(inside_footprint(part_xy, whole_xy, margin).mean())
 
 
-def inside_footprint(points: np.ndarray, footprint: np.ndarray, margin: float) -> np.ndarray:
-    """Which of ``points`` (P, 2) lie inside the convex hull of ``footprint`` (F, 2) grown by
-    ``margin`` (each edge pushed out): (P,) bool, all False when the footprint has no area.
-    Tested against the hull's half-planes (P x edges, vectorised): a Delaunay point location
-    took 25 ms a call on an object's footprint."""
+def hull_depth(points: np.ndarray, hull_of: np.ndarray) -> np.ndarray | None:
+    """How deep each of ``points`` (P, D) lies inside the convex hull of ``hull_of`` (M, D),
+    D = 2 or 3: the distance to its nearest facet's plane, negative outside (P,); None when
+    the hull has no area or volume. Tested against the facets' half-planes (P x facets,
+    vectorised): a Delaunay point location took 25 ms a call on an object's footprint."""
     from scipy.spatial import ConvexHull, QhullError
 
     try:
-        eq = ConvexHull(footprint).equations  # (E, 3): unit normal n, offset c; inside n.x + c <= 0
+        eq = ConvexHull(
+            hull_of
+        ).equations  # (E, D + 1): unit normal n, offset c; inside n.x + c <= 0
     except (QhullError, ValueError):
-        return np.zeros(len(points), dtype=bool)
-    return np.all(points @ eq[:, :2].T + eq[:, 2] <= margin, axis=1)
+        return None
+    return -(points @ eq[:, :-1].T + eq[:, -1]).max(axis=1)
+
+
+def inside_footprint(points: np.ndarray, footprint: np.ndarray, margin: float) -> np.ndarray:
+    """Which of ``points`` (P, 2) lie inside the convex hull of ``footprint`` (F, 2) grown by
+    ``margin`` (each edge pushed out): (P,) bool, all False when the footprint has no area."""
+    depth = hull_depth(points, footprint)
+    return np.zeros(len(points), dtype=bool) if depth is None else depth >= -margin
 
 
 def within_round(
@@ -199,18 +208,11 @@ def _lies_within(
     return within_footprint(planar[part], planar[whole], margin) >= share
 
 
-def concavity_m(points: np.ndarray, hull_of: np.ndarray) -> float:
-    """How deep (90th percentile, metres) ``points`` (N, 3) lie inside the convex hull of
-    ``hull_of`` (M, 3): 0 for the points of a convex surface, the depth of a dent for a
-    concave one."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    try:
-        hull = ConvexHull(hull_of)
-    except (QhullError, ValueError):
-        return 0.0
-    inside = -(points @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1)
-    return float(np.percentile(inside, 90))
+def _concavity_m(depth: np.ndarray | None) -> float:
+    """How deep points lie inside a convex hull (their :func:`hull_depth`): the 90th
+    percentile, metres; 0 for the points of a convex surface, a dent's depth for a concave
+    one, 0 when there is no hull."""
+    return 0.0 if depth is None else float(np.percentile(depth, 90))
 
 
 def convex_gain_m(
@@ -226,7 +228,12 @@ def convex_gain_m(
     p = np.column_stack([xy[part], hs[part]])[:: max(1, len(hs[part]) // 1000)]
     w = np.column_stack([xy[whole], hs[whole]])[:: max(1, len(hs[whole]) // 1000)]
     both = np.vstack([p, w])
-    return max(concavity_m(p, both) - concavity_m(p, p), concavity_m(w, both) - concavity_m(w, w))
+    joined = hull_depth(both, both)  # one hull of the union for both regions' points
+    in_p, in_w = (None, None) if joined is None else (joined[: len(p)], joined[len(p) :])
+    return max(
+        _concavity_m(in_p) - _concavity_m(hull_depth(p, p)),
+        _concavity_m(in_w) - _concavity_m(hull_depth(w, w)),
+    )
 
 
 def merge_parts(
