@@ -290,7 +290,7 @@ def main() -> None:
     import pybullet
 
     sources = [t.get("warped_source") for t in data["trials"] if t.get("found")]
-    geo = sum(s == "geometric" for s in sources)
+    geo = sum(bool(s) and s.startswith("geometric") for s in sources)
     fs = np.array(data["frame_seconds"])
     write_section(
         "grasp_success",

@@ -208,7 +208,7 @@ def test_fallback_gives_antipodal_grasps_on_a_box_cloud() -> None:
     box.apply_translation([0.0, 0.0, 0.04])
     pts = sample_surface(box, 2000, seed=0)
     grasps = geometric_grasps(pts, np.array([0.0, 0.0, 1.0]), ROBOTIQ_2F85)
-    assert grasps and all(g.source == "geometric" for g in grasps)
+    assert grasps and all(g.source.startswith("geometric") for g in grasps)
     top = grasps[0]
     closing = top.pose[:3, 0]
     assert abs(closing[1]) > 0.99  # across the 5 cm side
@@ -235,7 +235,7 @@ def test_when_every_transferred_grasp_is_blocked_the_fallback_still_grasps() -> 
     stage = GraspStage({"cup": [flipped]})
     assert all(c.source == "cup.from_below" for c in stage.candidates(obj, np.array([0, 0, 1.0])))
     got = stage.grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
-    assert got and all(g.source == "geometric" for g in got)
+    assert got and all(g.source.startswith("geometric") for g in got)
 
 
 def test_a_finger_that_would_land_on_the_seen_object_opens_and_recentres() -> None:
@@ -297,7 +297,7 @@ def test_an_object_fitted_as_the_wrong_category_still_gets_a_grasp_from_what_was
     wide[:, :2] *= 3.0  # a completed shape no stroke takes, as a wrong model can give
     obj.fit = replace(fit, completed=wide)
     got = GraspStage({}).grasps(obj, np.zeros((0, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
-    assert got and all(g.source == "geometric" for g in got)
+    assert got and all(g.source.startswith("geometric") for g in got)
     assert all(g.width_m <= ROBOTIQ_2F85.stroke_m for g in got)
 
 

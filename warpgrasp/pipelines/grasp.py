@@ -10,15 +10,10 @@ import numpy as np
 
 from ..models.grasping.collision import below_plane, box_counts, colliding_counts
 from ..models.grasping.demonstration import Demonstration, transfer
-from ..models.grasping.gripper import (
-    ROBOTIQ_2F85,
-    Gripper,
-    box_corners,
-    grasp_frame,
-    points_in_box,
-)
+from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, box_corners, points_in_box
+from ..models.grasping.model_free import model_free_grasps
 from .clouds import voxel_downsample
-from .shape import ShapedObject, plane_frame_extents
+from .shape import ShapedObject
 
 SCENE_VOXEL_M = 0.005  # the obstacle points' spacing (the scene's, see Pipeline._scene_points)
 
@@ -61,29 +56,16 @@ class GraspConfig:
 def geometric_grasps(
     points: np.ndarray, up: np.ndarray, gripper: Gripper, margin: float = 0.01
 ) -> list[Candidate]:
-    """Model-free grasps from an object's observed cloud: antipodal pairs across its principal
-    horizontal axes, from the top and from the side."""
-    box_pose, ext = plane_frame_extents(points, up)
-    rot, centre = box_pose[:3, :3], box_pose[:3, 3]
-    out = []
-    top = centre + rot[:, 2] * (ext[2] / 2)
-    for axis in (1, 0):  # the narrow horizontal axis first
-        width = ext[axis] + margin
-        if width > gripper.stroke_m:
-            continue
-        depth = min(gripper.pad_depth_m / 2 + 0.01, ext[2] * 0.6)
-        out.append(
-            Candidate(
-                grasp_frame(-rot[:, 2], rot[:, axis], top - rot[:, 2] * depth), width, "geometric"
-            )
-        )
-        other = 1 - axis
-        for sign in (1.0, -1.0):  # from the side, along the other horizontal axis
-            mid = centre + rot[:, other] * sign * max(0.0, ext[other] / 2 - gripper.pad_depth_m / 2)
-            out.append(
-                Candidate(grasp_frame(-sign * rot[:, other], rot[:, axis], mid), width, "geometric")
-            )
-    return out
+    """Model-free grasps from an object's points (see model_free.py): from above, from the
+    side and on the rim; source "geometric.<family>"."""
+    return [
+        Candidate(pose, width, f"geometric.{family}")
+        for pose, width, family in model_free_grasps(points, up, gripper, margin)
+    ]
+
+
+def is_geometric(c: Candidate) -> bool:
+    return c.source.startswith("geometric")
 
 
 def _poses_widths(cands: list[Candidate]) -> tuple[np.ndarray, np.ndarray]:
@@ -161,7 +143,7 @@ class GraspStage:
         own_fine = voxel_downsample(own, 0.002)[0]
         cands = self.candidates(obj, up)
         kept = self._feasible(cands, obj, obstacles, own_fine, up, offset, view_dir)
-        if not kept and not any(c.source == "geometric" for c in cands):
+        if not kept and not any(is_geometric(c) for c in cands):
             # every transferred grasp is blocked here (a neighbour, the table): the object is
             # still graspable, so try model-free ones, from the completed shape (a partial
             # view's extents underestimate the width)
@@ -216,6 +198,8 @@ class GraspStage:
             return []
         hits = colliding_counts(*_poses_widths(placed), self.gripper, obstacles)
         free = [(c, int(h)) for c, h in zip(placed, hits, strict=True) if h <= limit]
+        blocked = [c for c, h in zip(placed, hits, strict=True) if h > limit]
+        free += self._backed_off_obstacles(blocked, obstacles)
         clear = self._approach_clear([c for c, _ in free], obstacles, up, offset)
         kept = []
         for (c, h), ok in zip(free, clear, strict=True):
@@ -223,6 +207,31 @@ class GraspStage:
                 self._score(c, obj, up, view_dir, h)
                 kept.append(c)
         return kept
+
+    def _backed_off_obstacles(
+        self, cands: list[Candidate], obstacles: np.ndarray
+    ) -> list[tuple[Candidate, int]]:
+        """Blocked grasps backed off along their approach, in steps of 5 mm up to half the pad
+        depth, to the first position where they are clear: fingertips that would dig into what
+        an object stands on (an eraser on a box, a shaker in a bowl) still leave the pads half
+        on it. Each with its collision count; the rest are dropped."""
+        steps = np.arange(0.005, self.gripper.pad_depth_m / 2 + 1e-9, 0.005)
+        if not cands or len(steps) == 0:
+            return []
+        poses, widths = _poses_widths(cands)
+        shifted = np.repeat(poses, len(steps), axis=0)  # (C * S, 4, 4), steps fastest
+        shifted[:, :3, 3] -= shifted[:, :3, 2] * np.tile(steps, len(cands))[:, None]
+        hits = colliding_counts(shifted, np.repeat(widths, len(steps)), self.gripper, obstacles)
+        hits = hits.reshape(len(cands), len(steps))
+        out = []
+        for c, row, k in zip(cands, hits, range(len(cands)), strict=True):
+            ok = np.flatnonzero(row <= self.config.collision_points)
+            if len(ok):
+                j = int(ok[0])
+                parts = {**c.parts, "cleared_mm": float(steps[j]) * 1000}
+                moved = Candidate(shifted[k * len(steps) + j], c.width_m, c.source, c.score, parts)
+                out.append((moved, int(row[j])))
+        return out
 
     def _clear_fingers(
         self, c: Candidate, own: np.ndarray, clearance: float = 0.004
@@ -355,7 +364,7 @@ class GraspStage:
             + 0.15 * max(0.0, top_down)
             + 0.1 * max(0.0, toward_camera)
             + 0.1 * clearance
-            - (0.1 if c.source == "geometric" else 0.0)
+            - (0.1 if is_geometric(c) else 0.0)
         )
         # a user's demonstration is what they asked for: ahead of the bundled ones, ranked among
         # themselves by how well each predicts itself (the paper's heuristic)

@@ -1,0 +1,98 @@
+"""Model-free grasps (models/grasping/model_free.py) through the grasp stage: what an object no
+category explains gets, from above, from the side and on the rim, and what it must not get."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from warpgrasp.models.grasping.collision import colliding_points
+from warpgrasp.models.grasping.gripper import ROBOTIQ_2F85, points_in_box
+from warpgrasp.models.grasping.model_free import model_free_grasps
+from warpgrasp.models.shape.learning import sample_surface
+from warpgrasp.pipelines.clouds import ObjectCloud
+from warpgrasp.pipelines.grasp import GraspStage
+from warpgrasp.pipelines.shape import ShapedObject
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def _box(extents, z0=0.0, count=3000, seed=0) -> np.ndarray:
+    box = trimesh.creation.box(extents=extents)
+    box.apply_translation([0.0, 0.0, z0 + extents[2] / 2])
+    return sample_surface(box, count, seed=seed)
+
+
+def _unknown(points: np.ndarray) -> ShapedObject:
+    return ShapedObject(ObjectCloud(points, np.zeros((2, 2), bool), (0, 0, 1, 1)), "unknown", None)
+
+
+def _open_cup(radius: float, height: float, wall: float = 0.003) -> np.ndarray:
+    side = trimesh.creation.annulus(r_min=radius - wall, r_max=radius, height=height)
+    side.apply_translation([0.0, 0.0, height / 2])
+    floor = trimesh.creation.cylinder(radius=radius, height=wall)
+    floor.apply_translation([0.0, 0.0, wall / 2])
+    return np.vstack([sample_surface(side, 4000, seed=1), sample_surface(floor, 800, seed=2)])
+
+
+def test_a_box_gets_grasps_from_above_and_the_side_across_its_narrow_span() -> None:
+    pts = _box([0.12, 0.05, 0.08])
+    cands = model_free_grasps(pts, UP, ROBOTIQ_2F85)
+    families = {f for _, _, f in cands}
+    assert {"top", "side"} <= families
+    pose, width, family = cands[0]
+    assert family == "top" and abs(pose[:3, 0] @ [0.0, 1.0, 0.0]) > 0.99  # across the 5 cm
+    assert 0.05 <= width <= 0.065
+    assert all(w <= ROBOTIQ_2F85.stroke_m for _, w, _ in cands)
+    sides = [p for p, _, f in cands if f == "side"]
+    assert all(abs(p[:3, 2] @ UP) < 1e-9 for p in sides)  # horizontal approach
+    assert all(p[2, 3] > ROBOTIQ_2F85.pad_width_m / 2 for p in sides)  # fingers above the table
+
+
+def test_a_few_stray_points_do_not_push_a_graspable_object_over_the_stroke() -> None:
+    """A 7 cm box with 20 flying pixels 3 cm off a corner: its full span is over the stroke
+    at every yaw, its 2-98 percentile span is not, and every grasp's width is the box's."""
+    pts = _box([0.07, 0.07, 0.08])
+    stray = np.array([0.065, 0.065, 0.04]) + np.random.default_rng(0).normal(0, 0.002, (20, 3))
+    cloud = np.vstack([pts, stray])
+    cands = model_free_grasps(cloud, UP, ROBOTIQ_2F85)
+    tops = [w for _, w, f in cands if f == "top"]
+    assert tops and max(tops) < 0.07 * np.sqrt(2) + 0.011
+    got = GraspStage({}).grasps(_unknown(cloud), np.zeros((0, 3)), UP, 0.0)
+    assert got and all(g.width_m <= ROBOTIQ_2F85.stroke_m for g in got)
+
+
+def test_an_open_container_wider_than_the_stroke_is_held_by_its_rim() -> None:
+    """An 11 cm cup (3 mm wall): nothing fits across it, so the grasp takes the wall between
+    the pads, one finger inside; a closed box as wide gets no grasp at all (the inner finger
+    would land on its lid)."""
+    cup = _open_cup(0.055, 0.09)
+    got = GraspStage({}).grasps(_unknown(cup), np.zeros((0, 3)), UP, 0.0)
+    assert got, "a rim grasp"
+    best = got[0]
+    assert best.source == "geometric.rim"
+    assert best.width_m <= ROBOTIQ_2F85.stroke_m
+    held = cup[points_in_box(cup, best.pose, ROBOTIQ_2F85.closing_region(best.width_m))]
+    radius = np.linalg.norm(held[:, :2], axis=1)
+    assert len(held) > 20 and radius.min() > 0.050  # the wall, not the floor
+    assert colliding_points(best.pose, ROBOTIQ_2F85, best.width_m, cup) == 0
+    closed = _box([0.11, 0.11, 0.09], count=6000)
+    assert GraspStage({}).grasps(_unknown(closed), np.zeros((0, 3)), UP, 0.0) == []
+
+
+def test_a_grasp_on_an_object_standing_on_another_backs_off_its_support() -> None:
+    """A 2.5 cm eraser on a 6 cm box as wide: every grasp from above would push the fingertips
+    into the box below; the stage backs them off along the approach until they clear it, with
+    the pads still on the eraser."""
+    eraser = _box([0.10, 0.05, 0.025], z0=0.06, count=2000)
+    support = _box([0.14, 0.07, 0.06], count=3000)
+    stage = GraspStage({})
+    got = stage.grasps(_unknown(eraser), support, UP, 0.0)
+    assert got
+    backed = [g for g in got if g.parts.get("cleared_mm", 0.0) > 0]
+    assert backed, "the fingertips had to back off"
+    for g in backed:
+        assert colliding_points(g.pose, ROBOTIQ_2F85, g.width_m, support) <= 3
+        held = points_in_box(eraser, g.pose, ROBOTIQ_2F85.closing_region(g.width_m)).sum()
+        assert held > 20
+        assert g.parts["cleared_mm"] <= ROBOTIQ_2F85.pad_depth_m / 2 * 1000 + 1e-6

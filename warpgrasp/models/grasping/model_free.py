@@ -1,0 +1,112 @@
+"""Model-free grasp candidates from an object's points: the grasps an object gets when no
+category explains it, or when every transferred grasp is blocked.
+
+Three families, sampled densely because in clutter most of them are blocked by a neighbour
+and the collision checks (batched, see collision.py) are cheap next to a missed object:
+- from above, closing across the object at 12 yaws (and at three places along a long one);
+- from the side, at 8 horizontal approach directions;
+- on the rim, from above with one finger inside: what an open container wider than the
+  stroke (a wide cup, a bowl, a basket) admits. On a closed object the inner finger lands on
+  its top, which the grasp stage's own-point check rejects.
+Widths are 2-98 percentile spans, so a few stray points do not push a graspable object over
+the stroke; the grasp stage opens a grasp whose finger would still land on the object.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .gripper import Gripper, grasp_frame
+
+TOP_YAWS = 12
+SIDE_DIRECTIONS = 8
+RIM_AZIMUTHS = 8
+RIM_WIDTH_M = 0.03  # the opening across a rim: walls up to ~15 mm thick fit between the pads
+RIM_BAND_M = 0.015  # the points this far below the top are the rim
+
+
+def _span(values: np.ndarray) -> tuple[float, float]:
+    lo, hi = np.percentile(values, [2.0, 98.0])
+    return float(lo), float(hi)
+
+
+def horizontal_frame(points: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(3, 3) columns x, y, up: x the principal horizontal axis of the points."""
+    up = up / np.linalg.norm(up)
+    flat = points - points.mean(0)
+    flat = flat - np.outer(flat @ up, up)
+    _, vecs = np.linalg.eigh(flat.T @ flat)
+    x = vecs[:, -1] - (vecs[:, -1] @ up) * up
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(up, x), up])
+
+
+def model_free_grasps(
+    points: np.ndarray, up: np.ndarray, gripper: Gripper, margin: float = 0.01
+) -> list[tuple[np.ndarray, float, str]]:
+    """Grasp candidates (pose (4, 4) gripper -> points' frame, opening width, family) for an
+    object's points (P, 3), best guesses first: top grasps across the narrowest span first."""
+    if len(points) < 10:
+        return []
+    rot = horizontal_frame(points, up)
+    x, y, up = rot[:, 0], rot[:, 1], rot[:, 2]
+    heights = points @ up
+    bottom, top = _span(heights)
+    tall = top - bottom
+    out: list[tuple[np.ndarray, float, str]] = []
+
+    # from above: pads half a pad deep below the top, or 60% of a low object's height
+    depth = min(gripper.pad_depth_m / 2 + 0.01, tall * 0.6)
+    tops = []
+    for yaw in np.arange(TOP_YAWS) * np.pi / TOP_YAWS:
+        closing = np.cos(yaw) * x + np.sin(yaw) * y
+        along = np.cross(up, closing)
+        lo, hi = _span(points @ closing)
+        width = hi - lo + margin
+        if width > gripper.stroke_m:
+            continue
+        a_lo, a_hi = _span(points @ along)
+        length = a_hi - a_lo
+        # a long object is also tried a quarter of its length either side of its middle
+        places = (0.0, -0.25, 0.25) if length > 4 * gripper.pad_width_m else (0.0,)
+        for f in places:
+            tcp = (
+                closing * (lo + hi) / 2
+                + along * ((a_lo + a_hi) / 2 + f * length)
+                + up * (top - depth)
+            )
+            tops.append((width, f != 0.0, grasp_frame(-up, closing, tcp)))
+    tops.sort(key=lambda t: (t[1], t[0]))  # middles first, the narrowest span first
+    out += [(pose, width, "top") for width, _, pose in tops]
+
+    # from the side: the pads' centre half a pad in from the near face, at mid-height (and
+    # high enough that the fingers, pad_width across, keep off what the object stands on)
+    height = max((bottom + top) / 2, bottom + gripper.pad_width_m / 2 + 0.005)
+    for k in range(SIDE_DIRECTIONS):
+        phi = 2 * np.pi * k / SIDE_DIRECTIONS
+        approach = np.cos(phi) * x + np.sin(phi) * y
+        closing = np.cross(up, approach)
+        lo, hi = _span(points @ closing)
+        width = hi - lo + margin
+        if width > gripper.stroke_m:
+            continue
+        near, far = _span(points @ approach)
+        inset = min((far - near) / 2, gripper.pad_depth_m / 2)
+        tcp = closing * (lo + hi) / 2 + approach * (near + inset) + up * height
+        out.append((grasp_frame(approach, closing, tcp), width, "side"))
+
+    # on the rim, from above: the outer pad just outside the top band's edge
+    band = points[heights >= top - RIM_BAND_M]
+    if len(band) >= 10:
+        centre = np.median(band, axis=0)
+        centre = centre - (centre @ up) * up
+        rim_depth = min(gripper.pad_depth_m / 2 + 0.005, tall * 0.6)
+        for k in range(RIM_AZIMUTHS):
+            phi = 2 * np.pi * k / RIM_AZIMUTHS
+            radial = np.cos(phi) * x + np.sin(phi) * y
+            edge = float(np.percentile((band - centre) @ radial, 98))
+            if edge < RIM_WIDTH_M:  # a narrow object: the top grasps take it whole
+                continue
+            tcp = centre + radial * (edge + 0.008 - RIM_WIDTH_M / 2) + up * (top - rim_depth)
+            out.append((grasp_frame(-up, radial, tcp), RIM_WIDTH_M, "rim"))
+    return out
