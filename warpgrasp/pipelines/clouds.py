@@ -168,6 +168,31 @@ def free_space(
     return FreeSpace(dist, int(x0), int(y0), cam.fx, cam.fy, cam.cx, cam.cy, w, h)
 
 
+def hidden_share(
+    frame: RGBDFrame, mask: np.ndarray, points: np.ndarray, occluder_m: float = 0.01
+) -> float:
+    """How much of an object's outline is not its own (0: in full view): the share of a ring
+    3-6 px outside its mask that lies off the image or whose depth is more than ``occluder_m``
+    nearer than the object's near side. There its silhouette is the image's edge or another
+    object's, so its footprint is not the object's."""
+    pad = 8
+    ys, xs = np.nonzero(mask)
+    y0, x0 = ys.min() - pad, xs.min() - pad  # may reach off the image
+    crop = np.zeros((ys.max() + pad + 1 - y0, xs.max() + pad + 1 - x0), dtype=bool)
+    crop[ys - y0, xs - x0] = True
+    ring = ndimage.binary_dilation(crop, iterations=6) & ~ndimage.binary_dilation(
+        crop, iterations=2
+    )
+    ry, rx = np.nonzero(ring)
+    ry, rx = ry + y0, rx + x0
+    h, w = mask.shape
+    on = (ry >= 0) & (ry < h) & (rx >= 0) & (rx < w)
+    depth = frame.depth_m[ry[on], rx[on]]
+    near = float(np.percentile(points[:, 2], 5)) if len(points) else 0.0
+    hidden = int((~on).sum()) + int(((depth > 0) & (depth < near - occluder_m)).sum())
+    return hidden / max(1, len(ry))
+
+
 @dataclass
 class ObjectCloud:
     """One object's observation: its clean cloud (camera frame), 2-D mask and box, and where
@@ -179,6 +204,7 @@ class ObjectCloud:
     label: str = "unknown"
     score: float = 1.0
     free_space: FreeSpace | None = None
+    hidden: float = 0.0  # share of its outline that something nearer borders (hidden_share)
 
     @property
     def num_points(self) -> int:
@@ -238,4 +264,5 @@ def mask_to_cloud(
         label=label,
         score=score,
         free_space=free_space(frame, mask, pts),
+        hidden=hidden_share(frame, mask, pts),
     )

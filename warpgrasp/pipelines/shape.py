@@ -14,6 +14,16 @@ from ..models.shape.inference import FitConfig, Mode, ShapeFit, ShapeFitter, fit
 from ..models.shape.model import ShapeModel
 from ..results import FitInfo, Mesh, ObjectResult, Pose
 from .clouds import ObjectCloud
+from .evidence import (
+    CLOSED_TOP,
+    IN_VIEW_HIDDEN,
+    OPEN_INSIDE,
+    ROUND,
+    inside_share,
+    observed_size,
+    plane_frame_extents,
+    round_footprint_ruled_out,
+)
 
 # Detector vocabulary -> bundled category (open-vocabulary names a user or Detic may use).
 SYNONYMS = {
@@ -80,6 +90,9 @@ class NamingConfig:
     finalists: int = 2  # candidates that get a full fit
     clear_ratio: float = 1.5  # runner-up's quick fit this much worse: only the best is refined
     retry_poor_fits: bool = True  # a refined fit above unknown_above_mm searches again
+    # the shape cues of evidence.py: an object whose inside is in view is no can, box or
+    # bottle; one whose footprint is elongated is no upright can
+    shape_cues: bool = True
     # the finalists' refinement of their quick fit (None: the stage's full fit config)
     refine_fit: FitConfig | None = REFINE_FIT
 
@@ -93,39 +106,6 @@ class ShapedObject:
     fit: ShapeFit | None  # None: no category explained it
     box_pose: np.ndarray | None = None  # (4, 4) oriented box on the table, for unknown objects
     box_extents: np.ndarray | None = None
-
-
-def plane_frame_extents(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """An upright oriented box around a cloud: pose (4, 4) with z = up, x = principal horizontal
-    axis, origin at the box centre; and extents (3,)."""
-    up = up / np.linalg.norm(up)
-    centred = points - points.mean(0)
-    flat = centred - np.outer(centred @ up, up)
-    cov = flat.T @ flat
-    _, vecs = np.linalg.eigh(cov)
-    x = vecs[:, -1] - (vecs[:, -1] @ up) * up
-    x /= np.linalg.norm(x)
-    y = np.cross(up, x)
-    rot = np.column_stack([x, y, up])
-    local = points @ rot
-    lo, hi = local.min(0), local.max(0)
-    pose = np.eye(4)
-    pose[:3, :3] = rot
-    pose[:3, 3] = rot @ ((lo + hi) / 2)
-    return pose, hi - lo
-
-
-def observed_size(
-    points: np.ndarray, up: np.ndarray | None, plane_offset: float | None
-) -> tuple[float, float] | None:
-    """An object's observed height above the support plane n·x + d = 0 (98th percentile, so a
-    stray point does not count) and its widest horizontal extent, metres; None without a
-    plane. Once per object: every category's size prior is checked against it."""
-    if up is None or plane_offset is None:
-        return None
-    height = float(np.percentile(points @ up + plane_offset, 98))
-    _, ext = plane_frame_extents(points, up)
-    return height, float(max(ext[0], ext[1]))
 
 
 class ShapeStage:
@@ -158,11 +138,16 @@ class ShapeStage:
         height, width = size
         h_lo, h_hi = prior["height"]
         w_lo, w_hi = prior["width"]
-        return (
+        sized = (
             (h_lo * (1 - m) - 0.01 <= height <= h_hi * (1 + m) + 0.01)
             and (width <= w_hi * (1 + m) + 0.01)
             and (width >= 0.4 * w_lo - 0.01)
         )
+        if not sized or "height_to_width" not in prior:
+            return sized
+        # a bowl is deep for its width, a plate shallow: their proportions tell them apart
+        r_lo, r_hi = prior["height_to_width"]
+        return r_lo * (1 - m) <= height / max(width, 1e-6) <= r_hi * (1 + m)
 
     def shape(
         self,
@@ -236,6 +221,16 @@ class ShapeStage:
                 continue
             size = observed_size(obj.points, up, plane_offset)
             cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, size)]
+            if self.naming.shape_cues and up is not None and plane_offset is not None:
+                inside = inside_share(obj.points, up, plane_offset)
+                if inside is not None and inside >= OPEN_INSIDE:  # its inside is in view
+                    cands = [c for c in cands if c not in CLOSED_TOP]
+            # only an object in full view shows its footprint (not one cut by the image's edge
+            # or another object: a plate half out of the image spans 3.7:1)
+            in_view = obj.hidden <= IN_VIEW_HIDDEN
+            if self.naming.shape_cues and up is not None and in_view:
+                if round_footprint_ruled_out(obj.points, up):
+                    cands = [c for c in cands if c not in ROUND]
             if not cands:  # no category comes in its size: nothing explains it
                 result[i] = self._unknown(replace(obj, score=0.0), "unknown", up)
             shortlist += [(i, c) for c in cands]

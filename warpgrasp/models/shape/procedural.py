@@ -276,16 +276,22 @@ def open_box(rng: np.random.Generator) -> trimesh.Trimesh:
     return _centre_height(mesh)
 
 
-# Real-world size ranges (metres) of each generator, upright: height, and the larger horizontal
-# extent (handles included). The bundled models carry them as size priors for naming objects.
+# What real objects of each category measure standing upright (metres): height, the larger
+# horizontal extent (handles included) and, where it separates categories, height / width
+# (a bowl is deeper than a plate; a partial view can halve the width, hence the wide top).
+# Wider than the generators' own ranges: the bundled models carry these as size priors for
+# naming, and a fit scales a model to the object. Set from ordinary household objects: the
+# annotated real frames' (a 20-22 cm wipes canister and a 10 cm nut can are cans) and the
+# household meshes in ../shared/data (a 25 cm bleach bottle 10 cm wide, a 6.6 cm cup, plates
+# 2.3-2.7 cm tall at 0.10-0.15 of their width, bowls 0.34-0.41).
 SIZE_PRIORS: dict[str, dict[str, tuple[float, float]]] = {
-    "mug": {"height": (0.075, 0.11), "width": (0.085, 0.145)},
-    "cup": {"height": (0.08, 0.15), "width": (0.06, 0.09)},
-    "bowl": {"height": (0.035, 0.125), "width": (0.12, 0.25)},
-    "plate": {"height": (0.015, 0.035), "width": (0.16, 0.28)},
-    "bottle": {"height": (0.15, 0.30), "width": (0.05, 0.09)},
-    "can": {"height": (0.07, 0.16), "width": (0.053, 0.10)},
-    "box": {"height": (0.04, 0.25), "width": (0.05, 0.25)},
+    "mug": {"height": (0.07, 0.12), "width": (0.085, 0.15)},
+    "cup": {"height": (0.06, 0.16), "width": (0.06, 0.11)},
+    "bowl": {"height": (0.035, 0.125), "width": (0.10, 0.25), "height_to_width": (0.22, 2.0)},
+    "plate": {"height": (0.01, 0.035), "width": (0.14, 0.30), "height_to_width": (0.03, 0.2)},
+    "bottle": {"height": (0.12, 0.33), "width": (0.04, 0.11)},
+    "can": {"height": (0.04, 0.24), "width": (0.05, 0.13)},
+    "box": {"height": (0.03, 0.25), "width": (0.05, 0.30)},
     "open_box": {"height": (0.05, 0.15), "width": (0.12, 0.35)},
 }
 

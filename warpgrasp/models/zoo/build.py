@@ -39,6 +39,20 @@ def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> No
         )
 
 
+def write_priors(categories: list[str]) -> None:
+    """Rewrite the size priors in the bundled models' metadata from procedural.SIZE_PRIORS,
+    leaving the learned arrays as they are (no relearning)."""
+    from . import load_model
+
+    for category in categories:
+        model = load_model(category)
+        model.metadata["size_prior_m"] = {
+            k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
+        }
+        out = model.save(ZOO_DIR / f"{category}.npz")
+        print(f"{category}: size prior {model.metadata['size_prior_m']} -> {out}")
+
+
 def build_demos(categories: list[str]) -> None:
     """Write the bundled demonstrations of each category to models/zoo/demos/."""
     from . import load_model
@@ -61,7 +75,13 @@ def main() -> None:
     parser.add_argument("categories", nargs="*", default=sorted(procedural.GENERATORS))
     parser.add_argument("--meshes", type=int, default=procedural.TRAIN_SEEDS)
     parser.add_argument("--demos-only", action="store_true", help="rebuild the demonstrations only")
+    parser.add_argument(
+        "--priors-only", action="store_true", help="rewrite the models' size priors only"
+    )
     args = parser.parse_args()
+    if args.priors_only:
+        write_priors(args.categories)
+        return
     if not args.demos_only:
         build(args.categories, args.meshes)
     build_demos(args.categories)
