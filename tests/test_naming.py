@@ -105,6 +105,16 @@ def test_a_poor_fit_searches_again_and_is_unknown_only_if_still_poor(stage, monk
     assert out.box_extents is not None and out.box_pose is not None
 
 
+def test_a_fit_far_off_is_not_searched_again(stage, monkeypatch) -> None:
+    """Above retry_below_mm a full search never rescued a fit (an object of no category):
+    it is unknown at once, without the search's cost."""
+    script = {("mug", "quick"): 7.5, ("can", "quick"): 8.0, ("box", "quick"): 9.0}
+    script |= {("mug", "refine"): 7.0, ("can", "refine"): 7.8}
+    (out,), fits = run(stage, monkeypatch, script, [object_of_size(*MUG_SIZED)])
+    assert not [c for c, k in fits.calls if k == "search"]
+    assert out.label == "unknown"
+
+
 def test_only_categories_of_a_plausible_size_are_tried(stage, monkeypatch) -> None:
     _, fits = run(stage, monkeypatch, {}, [object_of_size(*TALL)])
     assert {c for c, k in fits.calls if k == "quick"} == {"can", "box"}

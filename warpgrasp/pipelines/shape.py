@@ -90,6 +90,10 @@ class NamingConfig:
     finalists: int = 2  # candidates that get a full fit
     clear_ratio: float = 1.5  # runner-up's quick fit this much worse: only the best is refined
     retry_poor_fits: bool = True  # a refined fit above unknown_above_mm searches again
+    # ... unless it is this far off: no search brought one above 8 mm under 7.7 (measured on
+    # the annotated real frames: rescued fits came from 3.6-4.7 mm; out-of-category objects
+    # at 8-10 mm cost a full search each for nothing)
+    retry_below_mm: float = 6.0
     # the shape cues of evidence.py: an object whose inside is in view is no can, box or
     # bottle; one whose footprint is elongated is no upright can
     shape_cues: bool = True
@@ -258,7 +262,8 @@ class ShapeStage:
         retry = [
             (i, c)
             for i, c in finalists
-            if self.naming.retry_poor_fits and best_mm.get(i, 0.0) > self.naming.unknown_above_mm
+            if self.naming.retry_poor_fits
+            and self.naming.unknown_above_mm < best_mm.get(i, 0.0) <= self.naming.retry_below_mm
         ]
         for key, fit in self._fit_groups(retry, objects, up, full).items():
             if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
