@@ -3,6 +3,8 @@ category explains gets, from above, from the side and on the rim, and what it mu
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import trimesh
 
@@ -96,3 +98,39 @@ def test_a_grasp_on_an_object_standing_on_another_backs_off_its_support() -> Non
         held = points_in_box(eraser, g.pose, ROBOTIQ_2F85.closing_region(g.width_m)).sum()
         assert held > 20
         assert g.parts["cleared_mm"] <= ROBOTIQ_2F85.pad_depth_m / 2 * 1000 + 1e-6
+
+
+def test_a_hidden_back_counts_as_deep_as_the_object_is_wide() -> None:
+    """A 10 cm canister seen from the side (its near half, no lid in view) spans 5 cm along
+    the view: without the view every grasp closes across that false depth; with it none is
+    offered, since the canister is wider than the stroke. A box whose top is in view keeps
+    its grasp across its real 5 cm depth."""
+    rng = np.random.default_rng(0)
+    t = rng.uniform(np.pi, 2 * np.pi, 4000)  # the half facing a camera on the -y side
+    canister = np.column_stack([0.05 * np.cos(t), 0.05 * np.sin(t), rng.uniform(0, 0.2, 4000)])
+    view = np.array([0.0, 1.0, -1.0])  # looking along +y, 45 degrees down
+    blind = model_free_grasps(canister, UP, ROBOTIQ_2F85)
+    assert blind and min(w for _, w, _ in blind) < 0.065  # across the false depth
+    assert model_free_grasps(canister, UP, ROBOTIQ_2F85, view=view) == []
+    box = _box([0.12, 0.05, 0.08])  # its top seen whole: the depth is in view
+    seen = model_free_grasps(box, UP, ROBOTIQ_2F85, view=view)
+    assert seen and seen[0][2] == "top" and seen[0][1] < 0.065
+
+
+def test_an_object_without_grasps_says_why() -> None:
+    """Too wide: the message gives the span and the stroke. Blocked: a 5 cm box walled in
+    on every side by points as tall as it is."""
+    stage = GraspStage({})
+    wide = _unknown(_box([0.11, 0.11, 0.09], count=6000))
+    assert stage.grasps(wide, np.zeros((0, 3)), UP, 0.0) == []
+    reason = stage.no_grasp_reason(wide, UP)
+    assert reason.startswith("too wide") and "opens 85 mm" in reason
+    span = int(re.search(r"spans at least (\d+) mm", reason).group(1))
+    assert 108 <= span <= 125  # 110 mm, a little more where no yaw lines up with a side
+    small = _unknown(_box([0.05, 0.05, 0.08]))
+    g = np.linspace(-0.15, 0.15, 61)
+    xx, yy, zz = np.meshgrid(g, g, np.linspace(0.005, 0.2, 40), indexing="ij")
+    around = np.column_stack([xx.ravel(), yy.ravel(), zz.ravel()])
+    around = around[np.abs(around[:, :2]).max(1) > 0.03]  # everything but the box's own cell
+    assert stage.grasps(small, around, UP, 0.0) == []
+    assert stage.no_grasp_reason(small, UP).startswith("every grasp within")

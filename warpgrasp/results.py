@@ -130,6 +130,11 @@ class ObjectResult(BaseModel):
     mask: MaskRLE | None = None
     mesh: Mesh | None = Field(default=None, description="in the camera frame")
     grasps: list[Grasp] = Field(default_factory=list)
+    no_grasp_reason: str | None = Field(
+        default=None,
+        description="why no grasp is offered, when none is: too wide for the gripper, or "
+        "every grasp within its stroke blocked by the table or a neighbour",
+    )
 
     def mesh_trimesh(self, camera_to_world: Any = None) -> Any:
         """The completed mesh as a ``trimesh.Trimesh``, in the camera frame, or in the world

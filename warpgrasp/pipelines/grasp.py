@@ -11,7 +11,7 @@ import numpy as np
 from ..models.grasping.collision import below_plane, box_counts, colliding_counts
 from ..models.grasping.demonstration import Demonstration, transfer
 from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, box_corners, points_in_box
-from ..models.grasping.model_free import model_free_grasps
+from ..models.grasping.model_free import model_free_grasps, narrowest_span
 from .clouds import voxel_downsample
 from .shape import ShapedObject
 
@@ -54,13 +54,18 @@ class GraspConfig:
 
 
 def geometric_grasps(
-    points: np.ndarray, up: np.ndarray, gripper: Gripper, margin: float = 0.01
+    points: np.ndarray,
+    up: np.ndarray,
+    gripper: Gripper,
+    margin: float = 0.01,
+    view: np.ndarray | None = None,
 ) -> list[Candidate]:
     """Model-free grasps from an object's points (see model_free.py): from above, from the
-    side and on the rim; source "geometric.<family>"."""
+    side and on the rim; source "geometric.<family>". ``view``: the viewing direction, for
+    the points of a partial view (not a completed shape)."""
     return [
         Candidate(pose, width, f"geometric.{family}")
-        for pose, width, family in model_free_grasps(points, up, gripper, margin)
+        for pose, width, family in model_free_grasps(points, up, gripper, margin, view)
     ]
 
 
@@ -84,7 +89,9 @@ class GraspStage:
         self.gripper = gripper
         self.config = config
 
-    def candidates(self, obj: ShapedObject, up: np.ndarray | None) -> list[Candidate]:
+    def candidates(
+        self, obj: ShapedObject, up: np.ndarray | None, view_dir: np.ndarray | None = None
+    ) -> list[Candidate]:
         cands: list[Candidate] = []
         if obj.fit is not None:
             categories = dict.fromkeys(
@@ -113,13 +120,19 @@ class GraspStage:
                     )
         poor = obj.fit is None or obj.fit.observed_chamfer_m * 1000 > self.config.poor_fit_mm
         if poor or not cands:
-            cands += self._geometric(obj.cloud.points, up)
+            cands += self._geometric(obj.cloud.points, up, view_dir)
         return cands
 
-    def _geometric(self, points: np.ndarray, up: np.ndarray | None) -> list[Candidate]:
-        """Model-free grasps of ``points``; without a table, "up" is the camera's -y."""
+    def _geometric(
+        self, points: np.ndarray, up: np.ndarray | None, view_dir: np.ndarray | None = None
+    ) -> list[Candidate]:
+        """Model-free grasps of ``points``; without a table, "up" is the camera's -y.
+        ``view_dir`` for the points of a partial view (what was seen, not a completed shape)."""
         return geometric_grasps(
-            points, up if up is not None else np.array([0.0, -1.0, 0.0]), self.gripper
+            points,
+            up if up is not None else np.array([0.0, -1.0, 0.0]),
+            self.gripper,
+            view=view_dir,
         )
 
     def grasps(
@@ -141,7 +154,7 @@ class GraspStage:
         # for every obstacle; at 2 mm to place a finger against the object itself
         obstacles = np.vstack([scene_points, voxel_downsample(own, SCENE_VOXEL_M)[0]])
         own_fine = voxel_downsample(own, 0.002)[0]
-        cands = self.candidates(obj, up)
+        cands = self.candidates(obj, up, view_dir)
         kept = self._feasible(cands, obj, obstacles, own_fine, up, offset, view_dir)
         if not kept and not any(is_geometric(c) for c in cands):
             # every transferred grasp is blocked here (a neighbour, the table): the object is
@@ -153,10 +166,35 @@ class GraspStage:
         if not kept and obj.fit is not None:
             # the completed shape may be the wrong category's (a cup fitted as a bowl is too
             # wide for the stroke): what was seen of it is the last resort
-            from_seen = self._geometric(seen, up)
+            from_seen = self._geometric(seen, up, view_dir)
             kept = self._feasible(from_seen, obj, obstacles, own_fine, up, offset, view_dir)
         kept.sort(key=lambda c: -c.score)
         return kept[: self.config.max_grasps]
+
+    def no_grasp_reason(
+        self, obj: ShapedObject, up: np.ndarray | None, view_dir: np.ndarray | None = None
+    ) -> str:
+        """Why ``grasps`` found nothing for ``obj``, in words a robot team can act on: the
+        object is wider than the stroke everywhere (its completed shape, or what was seen), or
+        grasps exist within the stroke but every one is blocked. The same inputs as
+        ``grasps``: the completed shape when fitted, else what was seen."""
+        up_ = up if up is not None else np.array([0.0, -1.0, 0.0])
+        fitted = obj.fit is not None
+        pts = obj.fit.completed if obj.fit is not None else obj.cloud.points
+        span = narrowest_span(pts, up_, None if fitted else view_dir)
+        stroke = self.gripper.stroke_m
+        shape = "completed shape" if fitted else "seen part"
+        if span + 0.01 > stroke:
+            return (
+                f"too wide to close across: its {shape} spans at least {span * 1000:.0f} mm at "
+                f"every angle, {(span + 0.01) * 1000:.0f} mm with the fingers' clearance, and "
+                f"the {self.gripper.name} opens {stroke * 1000:.0f} mm; no grasp on a rim or "
+                "edge was clear either"
+            )
+        return (
+            f"every grasp within the {self.gripper.name}'s {stroke * 1000:.0f} mm stroke "
+            "collides with the table, a neighbour or the object itself, or its way in is blocked"
+        )
 
     def _feasible(
         self,

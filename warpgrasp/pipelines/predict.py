@@ -93,6 +93,8 @@ class Pipeline:
                 )
                 for c in cands
             ]
+            if not cands:
+                res.no_grasp_reason = self.grasps.no_grasp_reason(shaped, up, view)
             if include_mesh and opts.mesh_format == "glb" and res.mesh is not None:
                 res.mesh = _as_glb(res.mesh)
             if opts.include_mask:

@@ -41,11 +41,44 @@ def horizontal_frame(points: np.ndarray, up: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.cross(up, x), up])
 
 
+def hidden_depth(
+    points: np.ndarray, up: np.ndarray, view: np.ndarray
+) -> tuple[np.ndarray, float] | None:
+    """Where a partial view cannot say how deep an object is: the surface at the far end of
+    what was seen (along the horizontal view direction) is seen edge-on, a silhouette, so the
+    back lies behind it. Then (the horizontal view direction, the object's span across the
+    view), since the back may reach as far as the object is wide (a 10 cm canister seen from
+    the side spans 5-7 cm in depth); None where the far end faces the camera (a box's or a
+    can's top, a cup's far inner wall), so the depth was seen."""
+    import open3d as o3d
+
+    vh = view - (view @ up) * up
+    if np.linalg.norm(vh) < 1e-6 or len(points) < 20:  # looking straight down: depth in view
+        return None
+    vh = vh / np.linalg.norm(vh)
+    along = points @ vh
+    lo, hi = _span(along)
+    far = along >= hi - 0.15 * (hi - lo)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    facing = np.abs(np.asarray(pcd.normals)[far] @ (view / np.linalg.norm(view)))
+    if len(facing) and float(np.median(facing)) >= 0.4:
+        return None
+    a_lo, a_hi = _span(points @ np.cross(up, vh))
+    return vh, a_hi - a_lo
+
+
 def model_free_grasps(
-    points: np.ndarray, up: np.ndarray, gripper: Gripper, margin: float = 0.01
+    points: np.ndarray,
+    up: np.ndarray,
+    gripper: Gripper,
+    margin: float = 0.01,
+    view: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, float, str]]:
     """Grasp candidates (pose (4, 4) gripper -> points' frame, opening width, family) for an
-    object's points (P, 3), best guesses first: top grasps across the narrowest span first."""
+    object's points (P, 3), best guesses first: top grasps across the narrowest span first.
+    ``view``: the camera's viewing direction onto a partial view's points, so a grasp closing
+    along a hidden depth counts the object as deep as it is wide (see hidden_depth)."""
     if len(points) < 10:
         return []
     rot = horizontal_frame(points, up)
@@ -53,6 +86,16 @@ def model_free_grasps(
     heights = points @ up
     bottom, top = _span(heights)
     tall = top - bottom
+    hidden = hidden_depth(points, up, view) if view is not None else None
+
+    def needed(closing: np.ndarray, lo: float, hi: float) -> float:
+        """The opening a grasp closing along ``closing`` needs: the span, or the hidden
+        depth's stand-in in proportion to how much it closes along the view."""
+        if hidden is None:
+            return hi - lo + margin
+        vh, across = hidden
+        return max(hi - lo, abs(float(closing @ vh)) * across) + margin
+
     out: list[tuple[np.ndarray, float, str]] = []
 
     # from above: pads half a pad deep below the top, or 60% of a low object's height
@@ -62,7 +105,7 @@ def model_free_grasps(
         closing = np.cos(yaw) * x + np.sin(yaw) * y
         along = np.cross(up, closing)
         lo, hi = _span(points @ closing)
-        width = hi - lo + margin
+        width = needed(closing, lo, hi)
         if width > gripper.stroke_m:
             continue
         a_lo, a_hi = _span(points @ along)
@@ -87,7 +130,7 @@ def model_free_grasps(
         approach = np.cos(phi) * x + np.sin(phi) * y
         closing = np.cross(up, approach)
         lo, hi = _span(points @ closing)
-        width = hi - lo + margin
+        width = needed(closing, lo, hi)
         if width > gripper.stroke_m:
             continue
         near, far = _span(points @ approach)
@@ -95,9 +138,11 @@ def model_free_grasps(
         tcp = closing * (lo + hi) / 2 + approach * (near + inset) + up * height
         out.append((grasp_frame(approach, closing, tcp), width, "side"))
 
-    # on the rim, from above: the outer pad just outside the top band's edge
+    # on the rim, from above: the outer pad just outside the top band's edge; not where the
+    # back is hidden, since the inner finger would go down where nothing was seen (a closed
+    # canister's lid)
     band = points[heights >= top - RIM_BAND_M]
-    if len(band) >= 10:
+    if len(band) >= 10 and hidden is None:
         centre = np.median(band, axis=0)
         centre = centre - (centre @ up) * up
         rim_depth = min(gripper.pad_depth_m / 2 + 0.005, tall * 0.6)
@@ -110,3 +155,21 @@ def model_free_grasps(
             tcp = centre + radial * (edge + 0.008 - RIM_WIDTH_M / 2) + up * (top - rim_depth)
             out.append((grasp_frame(-up, radial, tcp), RIM_WIDTH_M, "rim"))
     return out
+
+
+def narrowest_span(points: np.ndarray, up: np.ndarray, view: np.ndarray | None = None) -> float:
+    """The narrowest horizontal span of an object over the top grasps' yaws (metres), with a
+    hidden depth counted as model_free_grasps counts it: what a parallel-jaw gripper would
+    have to open to take it from above."""
+    rot = horizontal_frame(points, up)
+    x, y, up = rot[:, 0], rot[:, 1], rot[:, 2]
+    hidden = hidden_depth(points, up, view) if view is not None else None
+    spans = []
+    for yaw in np.arange(TOP_YAWS) * np.pi / TOP_YAWS:
+        closing = np.cos(yaw) * x + np.sin(yaw) * y
+        lo, hi = _span(points @ closing)
+        span = hi - lo
+        if hidden is not None:
+            span = max(span, abs(float(closing @ hidden[0])) * hidden[1])
+        spans.append(span)
+    return float(min(spans))
