@@ -2,6 +2,9 @@
 object): objects alone in their mask, merged, missed, spurious masks and the perception time,
 per frame and in all, for the clutter segmenter (the default) and the tabletop segmenter
 (WARPGRASP_GEOMETRIC_SEGMENTER=tabletop, the earlier default: the baseline) in the same run; and a picture of the masks on the cluttered frames.
+Then the whole pipeline as POST /predict runs it: bundled-category objects named right, offered a
+grasp, reported too wide for the stroke, and the score's calibration; beside it the same pipeline
+without the naming's shape cues (NamingConfig.shape_cues=False), in the same run.
 
     python bench/real_frames.py
 """
@@ -21,8 +24,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.perception import overlay
 from bench.report import REPORT, SHARED_DATA, contact_sheet, machine, table, write_section
 from warpgrasp.frames import RGBDFrame
+from warpgrasp.pipelines.factory import build_pipeline, bundled_models
 from warpgrasp.pipelines.perception import Perception
 from warpgrasp.pipelines.segmentation.metrics import score_points
+from warpgrasp.results import PredictOptions
+from warpgrasp.settings import Settings
 
 PICTURED = ("tabletop_02", "tabletop_06")
 
@@ -70,6 +76,8 @@ def main() -> None:
         rows,
     )
     print(text)
+    naming = naming_table(ann)
+    print(naming)
     contact_sheet(pics, REPORT.parent / "real_clutter_masks.png")
     write_section(
         "real_frames",
@@ -86,7 +94,76 @@ perception stage, second call. The baseline is the tabletop segmenter (the earli
 {text}
 
 ![clutter segmenter on tabletop_02 and tabletop_06](real_clutter_masks.png)
+
+### Names, grasps and scores through the whole pipeline
+
+The objects of the bundled categories (annotations without `out`), as `POST /predict` answers
+for each frame (default settings; seed 0). Named right: the label is one the annotation accepts;
+a merged or missed object counts as wrong. Grasped: at least one feasible grasp. Too wide: no
+grasp, and `no_grasp_reason` says the object is wider than the 85 mm stroke at every angle.
+Score >= 0.5: of the objects scored at least 0.5, how many are named right (the issue's
+calibration target is 90%). "without shape cues": the same pipeline with
+`NamingConfig.shape_cues=False` (no open-top or footprint cue; the size priors stay), same run.
+
+{naming}
 """,
+    )
+
+
+def naming_table(ann: dict) -> str:
+    rows = []
+    for variant in ("default", "without shape cues"):
+        pipeline = build_pipeline(Settings(), bundled_models())
+        if variant != "default":
+            from dataclasses import replace
+
+            pipeline.shapes.naming = replace(pipeline.shapes.naming, shape_cues=False)
+        total = np.zeros(6, dtype=int)  # objects, named, grasped, too wide, scored>=.5, right
+        for name, objs in ann.items():
+            frame = RGBDFrame.load(SHARED_DATA / "frames" / name)
+            res = pipeline.predict(frame, PredictOptions(include_mask=True, mesh_format="none"))
+            masks = [o.mask.decode() for o in res.objects if o.mask is not None]
+            s = score_points(masks, [tuple(o["xy"]) for o in objs])
+            counts = np.zeros(6, dtype=int)
+            for j, g in enumerate(objs):
+                if g.get("out"):
+                    continue
+                counts[0] += 1
+                if j not in s.alone_ids:
+                    continue  # merged or missed: wrong, and no grasp of its own
+                o = res.objects[s.owner[j]]
+                right = o.label in g["ok"]
+                counts[1] += right
+                counts[2] += bool(o.grasps)
+                counts[3] += bool(o.no_grasp_reason and o.no_grasp_reason.startswith("too wide"))
+                if o.score >= 0.5:
+                    counts[4] += 1
+                    counts[5] += right
+            total += counts
+            rows.append([variant, name, *counts[:4], f"{counts[5]}/{counts[4]}"])
+        pct = 100 * total[1] / max(1, total[0])
+        rows.append(
+            [
+                f"**{variant}, all**",
+                "",
+                total[0],
+                f"{total[1]} ({pct:.0f}%)",
+                f"{total[2]} ({100 * total[2] / max(1, total[0]):.0f}%)",
+                total[3],
+                f"{total[5]}/{total[4]}",
+            ]
+        )
+    return table(
+        [
+            "naming",
+            "frame",
+            "objects",
+            "named right",
+            "grasped",
+            "too wide",
+            "right at score >= 0.5",
+        ],
+        rows,
     )
 
 
