@@ -9,7 +9,12 @@ Each object's grasps are executed in pybullet (warpgrasp.simulation: floating Ro
 geometry with coupled fingers, 60 N per finger, rubber pads of friction 1.0), lifted 10 cm and
 held 2 s; success = the object stays in the gripper (both pads on it, off the table, still).
 
-    python bench/grasp_success.py [--scenes 24] [--seed 0] [--no-report]
+With ``--meshes household`` the scenes are made of the REAL household-object meshes in
+../shared/data/meshes/household instead (YCB-derived scans: cans, bottles, boxes lying flat, a
+mug, a cup, bowls, plates, and a pitcher outside the categories), each in its resting pose; none
+of them was used to learn a model or set a parameter of the grasp stage.
+
+    python bench/grasp_success.py [--scenes 24] [--seed 0] [--meshes procedural|household] [--no-report]
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.report import REPORT, chamfer_mm, machine, table, write_section
+from bench.report import REPORT, SHARED_DATA, chamfer_mm, machine, table, write_section
 from warpgrasp.models.grasping.gripper import ROBOTIQ_2F85, grasp_frame
 from warpgrasp.models.shape.procedural import HELD_OUT_SEED_START
 from warpgrasp.models.zoo import available, load_model
@@ -35,7 +40,15 @@ from warpgrasp.pipelines.predict import Pipeline, _near
 from warpgrasp.pipelines.shape import ShapedObject
 from warpgrasp.results import PredictOptions
 from warpgrasp.simulation import GraspSimulator
-from warpgrasp.synthetic import D435_640, D435_1280, OTHER_SHAPES, look_at, place_objects, render
+from warpgrasp.synthetic import (
+    D435_640,
+    D435_1280,
+    OTHER_SHAPES,
+    look_at,
+    make_object,
+    place_objects,
+    render,
+)
 
 METHODS = ("warped", "warped_top3", "fallback", "naive")
 YAW_PERIOD = {"mug": 360.0, "box": 180.0, "open_box": 180.0}  # others: symmetric about z
@@ -86,15 +99,50 @@ def naive_grasp(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
     return grasp_frame(-up, narrow, points.mean(0)), min(width, ROBOTIQ_2F85.stroke_m)
 
 
-def scene_categories(n_scenes: int, rng: np.random.Generator) -> list[list[str]]:
-    """Three objects a scene, cycling through every category and other shape evenly."""
-    names = [*available(), *OTHER_SHAPES]
+# The household meshes' categories (first) and the other names a user would accept; the pitcher
+# is in none. The "cup" has a handle (its top view reaches 6 cm out on one side, 4 elsewhere).
+HOUSEHOLD = {
+    "bleach_bottle": ("bottle",),
+    "bowl": ("bowl",),
+    "cracker_box_lying": ("box",),
+    "cup": ("cup", "mug"),
+    "mug": ("mug",),
+    "mustard_bottle": ("bottle",),
+    "pitcher": ("pitcher",),
+    "plate": ("plate",),
+    "potted_meat_can": ("can", "box"),
+    "pudding_box_lying": ("box",),
+    "shampoo_bottle_lying": ("bottle",),
+    "small_bowl": ("bowl",),
+    "small_plate": ("plate",),
+    "sugar_box_lying": ("box",),
+    "tomato_soup_can": ("can",),
+}
+HOUSEHOLD_DIR = SHARED_DATA / "meshes" / "household"
+
+
+def household_mesh(name: str, seed: int):
+    """A household mesh by file stem (the seed is unused: each mesh is one real object)."""
+    import trimesh
+
+    mesh = trimesh.load(HOUSEHOLD_DIR / f"{name}.ply", force="mesh")
+    centre = mesh.bounds.mean(0)
+    mesh.apply_translation([-centre[0], -centre[1], -mesh.bounds[0, 2]])
+    return mesh
+
+
+def scene_categories(
+    n_scenes: int, rng: np.random.Generator, names: list[str] | None = None
+) -> list[list[str]]:
+    """Three objects a scene, cycling through every name evenly (default: every category and
+    other shape)."""
+    names = names or [*available(), *OTHER_SHAPES]
     order = [names[i % len(names)] for i in range(3 * n_scenes)]
     rng.shuffle(order)
     return [order[3 * i : 3 * i + 3] for i in range(n_scenes)]
 
 
-def run(n_scenes: int, seed: int, only: set[int] | None = None) -> dict:
+def run(n_scenes: int, seed: int, only: set[int] | None = None, meshes: str = "procedural") -> dict:
     torch.set_num_threads(2)
     rng = np.random.default_rng(seed)
     models = {n: load_model(n) for n in available()}
@@ -102,12 +150,15 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None) -> dict:
     fallback = GraspStage({})
     trials: list[dict] = []
     frame_seconds = []
-    for s, cats in enumerate(scene_categories(n_scenes, rng)):
+    household = meshes == "household"
+    names = sorted(HOUSEHOLD) if household else None
+    make = household_mesh if household else make_object
+    for s, cats in enumerate(scene_categories(n_scenes, rng, names)):
         camera = D435_640 if s % 2 == 0 else D435_1280
         for attempt in range(20):  # three big objects may not fit the table: draw again
             try:
                 objects = place_objects(
-                    cats, rng, seed_base=HELD_OUT_SEED_START + 1000 * s + 50 * attempt
+                    cats, rng, seed_base=HELD_OUT_SEED_START + 1000 * s + 50 * attempt, make=make
                 )
                 break
             except RuntimeError:
@@ -143,11 +194,15 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None) -> dict:
             if iou > 0.5 and gt not in matched.values():
                 matched[i] = gt
         for k, so in enumerate(objects):
+            accepted = HOUSEHOLD[so.category] if household else (so.category,)
+            category = accepted[0]
             row: dict = {
                 "scene": s,
-                "category": so.category,
+                "category": category,
+                "accepted": list(accepted),
+                "object": so.category,
                 "camera": camera.width,
-                "graspable": graspable(so.mesh, so.category),
+                "graspable": graspable(so.mesh, category),
             }
             i = next((i for i, g in matched.items() if g == k), None)
             if i is None:
@@ -162,12 +217,12 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None) -> dict:
             row["centre_err_mm"] = 1000 * float(
                 np.linalg.norm(mesh_w.bounds.mean(0) - so.mesh.bounds.mean(0))
             )
-            if so.category in YAW_PERIOD and obj.label == so.category:
+            if category in YAW_PERIOD and obj.label == category:
                 d = np.degrees(
                     np.arctan2(pose_w[1, 0], pose_w[0, 0])
                     - np.arctan2(so.pose[1, 0], so.pose[0, 0])
                 )
-                p = YAW_PERIOD[so.category]
+                p = YAW_PERIOD[category]
                 row["yaw_err_deg"] = float(abs((d + p / 2) % p - p / 2))
 
             def execute(
@@ -203,7 +258,13 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None) -> dict:
             f"({done} found)",
             flush=True,
         )
-    return {"trials": trials, "frame_seconds": frame_seconds, "seed": seed, "scenes": n_scenes}
+    return {
+        "trials": trials,
+        "frame_seconds": frame_seconds,
+        "seed": seed,
+        "scenes": n_scenes,
+        "meshes": meshes,
+    }
 
 
 def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float]]]:
@@ -211,11 +272,12 @@ def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float
     for t in data["trials"]:
         by_cat[t["category"]].append(t)
     rows, rates = [], {}
-    for cat in [*available(), *OTHER_SHAPES, "all bundled", "all"]:
+    outside = {t["category"] for t in data["trials"]} - set(available())
+    for cat in [*available(), *sorted(outside), "all bundled", "all"]:
         if cat == "all":
             every = data["trials"]
         elif cat == "all bundled":
-            every = [t for t in data["trials"] if t["category"] not in OTHER_SHAPES]
+            every = [t for t in data["trials"] if t["category"] not in outside]
         else:
             every = by_cat.get(cat, [])
         ts = [t for t in every if t["graspable"]]  # rates over objects a 2F-85 can hold
@@ -233,12 +295,12 @@ def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float
         ce = [t["centre_err_mm"] for t in ts if "centre_err_mm" in t]
         ye = [t["yaw_err_deg"] for t in ts if "yaw_err_deg" in t]
         named = [t for t in ts if t.get("found")]
-        right = sum(t.get("label") == t["category"] for t in named)
+        right = sum(t.get("label") in t.get("accepted", [t["category"]]) for t in named)
         cells += [
             f"{np.mean(ch):.1f}" if ch else "-",
             f"{np.mean(ce):.1f}" if ce else "-",
             f"{np.median(ye):.0f}" if ye else "-",
-            f"{right}/{len(named)}" if cat not in OTHER_SHAPES else "-",
+            f"{right}/{len(named)}" if cat not in outside else "-",
         ]
         rows.append(cells)
     return rows, rates
@@ -273,9 +335,18 @@ def main() -> None:
     ap.add_argument("--no-report", action="store_true")
     ap.add_argument("--json", help="also write every trial (with the grasps executed) here")
     ap.add_argument("--only", type=int, nargs="+", help="run only these scene numbers (debugging)")
+    ap.add_argument(
+        "--meshes",
+        choices=("procedural", "household"),
+        default="procedural",
+        help="held-out procedural instances, or the REAL household meshes of ../shared/data",
+    )
     args = ap.parse_args()
+    if args.meshes == "household" and not HOUSEHOLD_DIR.is_dir():
+        print(f"no household meshes at {HOUSEHOLD_DIR}: nothing to measure")
+        return
     t0 = time.perf_counter()
-    data = run(args.scenes, args.seed, set(args.only) if args.only else None)
+    data = run(args.scenes, args.seed, set(args.only) if args.only else None, args.meshes)
     rows, rates = summarise(data)
     header = ["category", "graspable objects", "found", "warped top-1", "warped top-3", "fallback top-1",
               "naive top-1", "Chamfer mm", "centre err mm", "yaw err deg", "named right"]  # fmt: skip
@@ -285,13 +356,37 @@ def main() -> None:
         Path(args.json).write_text(json.dumps(data, indent=1))
     if args.no_report or args.only:
         return
-    png = REPORT.parent / "grasp_success.png"
-    plot(rates, png)
     import pybullet
 
     sources = [t.get("warped_source") for t in data["trials"] if t.get("found")]
     geo = sum(bool(s) and s.startswith("geometric") for s in sources)
     fs = np.array(data["frame_seconds"])
+    if args.meshes == "household":
+        plot(rates, REPORT.parent / "grasp_success_household.png")
+        write_section(
+            "grasp_success_household",
+            f"""## Grasp success in simulation on REAL household meshes (`bench/grasp_success.py --meshes household`)
+
+{machine()}; pybullet API {pybullet.getAPIVersion()}; seed {args.seed}; {args.scenes} scenes of
+three of the 15 REAL household-object meshes in `../shared/data/meshes/household` (YCB-derived
+scans, each in its resting pose: boxes and a shampoo bottle lying flat), drawn evenly, at random
+places and yaws, rendered and simulated exactly as in the procedural section above. None of these
+meshes was used to learn a model or tune the pipeline: the whole set is held out. Their
+categories are the names in the table (the meat tin counts as a can, the pitcher is outside every
+category). Rates over the objects a 2F-85 can hold, with 95% Wilson intervals; "warped" is the
+pipeline's top-ranked grasp ({geo} of {len(sources)} top-1 grasps from the model-free sampler).
+
+{text}
+
+Time per frame: median {np.median(fs):.1f} s, max {fs.max():.1f} s. Whole run:
+{time.perf_counter() - t0:.0f} s.
+
+![grasp success per category, household meshes](grasp_success_household.png)
+""",
+        )
+        return
+    png = REPORT.parent / "grasp_success.png"
+    plot(rates, png)
     write_section(
         "grasp_success",
         f"""## Grasp success in simulation (`bench/grasp_success.py`)

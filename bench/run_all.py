@@ -17,6 +17,7 @@ ORDER = [
     "real_frames.py",
     "grasp_transfer.py",
     "grasp_success.py",
+    "grasp_success.py --meshes household",
     "service.py",
     "ray_scaling.py",
     "mutation.py",  # last: it reruns the fast tier's tests of each mutant (about 6 min)
@@ -28,7 +29,8 @@ def main() -> int:
     for name in ORDER:
         t0 = time.perf_counter()
         print(f"== {name}", flush=True)
-        rc = subprocess.call([sys.executable, str(HERE / name)])
+        script, *args = name.split()
+        rc = subprocess.call([sys.executable, str(HERE / script), *args])
         print(f"== {name}: exit {rc} in {time.perf_counter() - t0:.0f} s", flush=True)
         if rc:
             failed.append(name)

@@ -74,10 +74,16 @@ def test_size_ignores_a_few_flying_pixels_and_the_footprint_tells_round_from_lon
     assert round_footprint_ruled_out(tray, UP)
 
 
-def test_bowls_and_plates_are_told_apart_by_their_proportions() -> None:
-    stage = ShapeStage({c: load_model(c) for c in ("bowl", "plate")})
+def test_bowls_plates_and_cups_are_told_apart_by_their_proportions() -> None:
+    """A 4.5 cm bowl is no plate, a 2.2 cm plate no bowl, and a small 12 x 4.9 cm bowl (the
+    household one) neither a cup nor a mug; a 9 x 8 cm cup and a mug with its handle stay."""
+    stage = ShapeStage({c: load_model(c) for c in ("bowl", "plate", "cup", "mug")})
     assert stage.plausible("bowl", (0.045, 0.15)) and not stage.plausible("plate", (0.045, 0.15))
     assert stage.plausible("plate", (0.022, 0.24)) and not stage.plausible("bowl", (0.022, 0.24))
+    small_bowl = (0.049, 0.12)
+    assert stage.plausible("bowl", small_bowl)
+    assert not stage.plausible("cup", small_bowl) and not stage.plausible("mug", small_bowl)
+    assert stage.plausible("cup", (0.09, 0.08)) and stage.plausible("mug", (0.081, 0.117))
 
 
 class Recorder:

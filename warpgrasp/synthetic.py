@@ -8,6 +8,8 @@ missing readings at depth edges, as a stereo camera gives them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,12 +88,15 @@ def place_objects(
     seed_base: int = procedural.HELD_OUT_SEED_START,
     spacing: float = 0.04,
     area: float = 0.5,
+    make: Callable[[str, int], trimesh.Trimesh] = make_object,
 ) -> list[SceneObject]:
-    """Objects standing upright at random yaws on the table, not touching (rejection sampling)."""
+    """Objects in their resting pose at random yaws on the table, not touching (rejection
+    sampling). ``make``: a name and a seed -> a mesh resting on z = 0 (default: a bundled
+    category's generator or one of OTHER_SHAPES)."""
     placed: list[SceneObject] = []
     footprints: list[tuple[np.ndarray, float]] = []
     for i, cat in enumerate(categories):
-        mesh = make_object(cat, seed_base + int(rng.integers(0, 10_000)))
+        mesh = make(cat, seed_base + int(rng.integers(0, 10_000)))
         radius = float(np.linalg.norm(mesh.extents[:2]) / 2)
         for _ in range(200):
             xy = rng.uniform(-area / 2, area / 2, size=2)

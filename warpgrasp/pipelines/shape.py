@@ -87,6 +87,9 @@ class NamingConfig:
     quick_fit: FitConfig = QUICK_FIT
     unknown_above_mm: float = 3.5  # best quick fit's mean observed distance above this: unknown
     size_margin: float = 0.25  # relative slack on the size priors
+    # ... and on their height / width: a ratio of two robust spans, which a partial view only
+    # raises (it can hide width, not height); 0.25 let a 12 x 4.9 cm bowl (0.44) pass as a mug
+    ratio_margin: float = 0.1
     finalists: int = 2  # candidates that get a full fit
     clear_ratio: float = 1.5  # runner-up's quick fit this much worse: only the best is refined
     retry_poor_fits: bool = True  # a refined fit above unknown_above_mm searches again
@@ -151,7 +154,8 @@ class ShapeStage:
             return sized
         # a bowl is deep for its width, a plate shallow: their proportions tell them apart
         r_lo, r_hi = prior["height_to_width"]
-        return r_lo * (1 - m) <= height / max(width, 1e-6) <= r_hi * (1 + m)
+        r = self.naming.ratio_margin
+        return r_lo * (1 - r) <= height / max(width, 1e-6) <= r_hi * (1 + r)
 
     def shape(
         self,

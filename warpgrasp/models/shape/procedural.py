@@ -278,15 +278,17 @@ def open_box(rng: np.random.Generator) -> trimesh.Trimesh:
 
 # What real objects of each category measure standing upright (metres): height, the larger
 # horizontal extent (handles included) and, where it separates categories, height / width
-# (a bowl is deeper than a plate; a partial view can halve the width, hence the wide top).
+# (a bowl is deeper than a plate, a cup or mug deeper than a bowl: a 12 x 4.9 cm bowl was
+# named a cup without it; a partial view can halve the width, hence the wide tops).
 # Wider than the generators' own ranges: the bundled models carry these as size priors for
 # naming, and a fit scales a model to the object. Set from ordinary household objects: the
 # annotated real frames' (a 20-22 cm wipes canister and a 10 cm nut can are cans) and the
 # household meshes in ../shared/data (a 25 cm bleach bottle 10 cm wide, a 6.6 cm cup, plates
-# 2.3-2.7 cm tall at 0.10-0.15 of their width, bowls 0.34-0.41).
+# 2.3-2.7 cm tall at 0.10-0.15 of their width, bowls 0.34-0.41, a mug 0.69 with its handle;
+# the widest generated mug 0.52).
 SIZE_PRIORS: dict[str, dict[str, tuple[float, float]]] = {
-    "mug": {"height": (0.07, 0.12), "width": (0.085, 0.15)},
-    "cup": {"height": (0.06, 0.16), "width": (0.06, 0.11)},
+    "mug": {"height": (0.07, 0.12), "width": (0.085, 0.15), "height_to_width": (0.52, 1.6)},
+    "cup": {"height": (0.06, 0.16), "width": (0.06, 0.11), "height_to_width": (0.6, 3.0)},
     "bowl": {"height": (0.035, 0.125), "width": (0.10, 0.25), "height_to_width": (0.22, 2.0)},
     "plate": {"height": (0.01, 0.035), "width": (0.14, 0.30), "height_to_width": (0.03, 0.2)},
     "bottle": {"height": (0.12, 0.33), "width": (0.04, 0.11)},
