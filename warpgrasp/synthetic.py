@@ -9,7 +9,6 @@ missing readings at depth edges, as a stereo camera gives them.
 from __future__ import annotations
 
 from collections.abc import Callable
-
 from dataclasses import dataclass
 
 import numpy as np
