@@ -68,6 +68,18 @@ def hidden_depth(
     return vh, a_hi - a_lo
 
 
+def span_across(
+    closing: np.ndarray, lo: float, hi: float, hidden: tuple[np.ndarray, float] | None
+) -> float:
+    """What a grasp closing along ``closing`` must span of an object whose points span
+    [lo, hi] along it: that, or where the back is hidden (``hidden_depth``), the object's width
+    in proportion to how much the grasp closes along the view."""
+    if hidden is None:
+        return hi - lo
+    vh, across = hidden
+    return max(hi - lo, abs(float(closing @ vh)) * across)
+
+
 def model_free_grasps(
     points: np.ndarray,
     up: np.ndarray,
@@ -87,15 +99,6 @@ def model_free_grasps(
     bottom, top = _span(heights)
     tall = top - bottom
     hidden = hidden_depth(points, up, view) if view is not None else None
-
-    def needed(closing: np.ndarray, lo: float, hi: float) -> float:
-        """The opening a grasp closing along ``closing`` needs: the span, or the hidden
-        depth's stand-in in proportion to how much it closes along the view."""
-        if hidden is None:
-            return hi - lo + margin
-        vh, across = hidden
-        return max(hi - lo, abs(float(closing @ vh)) * across) + margin
-
     out: list[tuple[np.ndarray, float, str]] = []
 
     # from above: pads half a pad deep below the top, or 60% of a low object's height
@@ -105,7 +108,7 @@ def model_free_grasps(
         closing = np.cos(yaw) * x + np.sin(yaw) * y
         along = np.cross(up, closing)
         lo, hi = _span(points @ closing)
-        width = needed(closing, lo, hi)
+        width = span_across(closing, lo, hi, hidden) + margin
         if width > gripper.stroke_m:
             continue
         a_lo, a_hi = _span(points @ along)
@@ -130,7 +133,7 @@ def model_free_grasps(
         approach = np.cos(phi) * x + np.sin(phi) * y
         closing = np.cross(up, approach)
         lo, hi = _span(points @ closing)
-        width = needed(closing, lo, hi)
+        width = span_across(closing, lo, hi, hidden) + margin
         if width > gripper.stroke_m:
             continue
         near, far = _span(points @ approach)
@@ -158,18 +161,13 @@ def model_free_grasps(
 
 
 def narrowest_span(points: np.ndarray, up: np.ndarray, view: np.ndarray | None = None) -> float:
-    """The narrowest horizontal span of an object over the top grasps' yaws (metres), with a
-    hidden depth counted as model_free_grasps counts it: what a parallel-jaw gripper would
-    have to open to take it from above."""
+    """The narrowest horizontal span of an object over the top grasps' yaws (metres), a hidden
+    depth counted as model_free_grasps counts it: what a parallel-jaw gripper would have to
+    open, less its clearance, to take it from above."""
     rot = horizontal_frame(points, up)
-    x, y, up = rot[:, 0], rot[:, 1], rot[:, 2]
-    hidden = hidden_depth(points, up, view) if view is not None else None
+    hidden = hidden_depth(points, rot[:, 2], view) if view is not None else None
     spans = []
     for yaw in np.arange(TOP_YAWS) * np.pi / TOP_YAWS:
-        closing = np.cos(yaw) * x + np.sin(yaw) * y
-        lo, hi = _span(points @ closing)
-        span = hi - lo
-        if hidden is not None:
-            span = max(span, abs(float(closing @ hidden[0])) * hidden[1])
-        spans.append(span)
+        closing = np.cos(yaw) * rot[:, 0] + np.sin(yaw) * rot[:, 1]
+        spans.append(span_across(closing, *_span(points @ closing), hidden))
     return float(min(spans))
