@@ -24,6 +24,7 @@ import json
 import sys
 import time
 from collections import defaultdict
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -121,14 +122,13 @@ HOUSEHOLD = {
 HOUSEHOLD_DIR = SHARED_DATA / "meshes" / "household"
 
 
-def household_mesh(name: str, seed: int):
-    """A household mesh by file stem (the seed is unused: each mesh is one real object)."""
+@cache
+def household_mesh(name: str):
+    """A household mesh by file stem, read once (place_objects moves a copy). The files rest
+    on z = 0, centred in x and y."""
     import trimesh
 
-    mesh = trimesh.load(HOUSEHOLD_DIR / f"{name}.ply", force="mesh")
-    centre = mesh.bounds.mean(0)
-    mesh.apply_translation([-centre[0], -centre[1], -mesh.bounds[0, 2]])
-    return mesh
+    return trimesh.load(HOUSEHOLD_DIR / f"{name}.ply", force="mesh")
 
 
 def scene_categories(
@@ -152,7 +152,8 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None, meshes: str = "p
     frame_seconds = []
     household = meshes == "household"
     names = sorted(HOUSEHOLD) if household else None
-    make = household_mesh if household else make_object
+    # each household mesh is one real object: place_objects' seed has nothing to draw
+    make = (lambda name, _seed: household_mesh(name)) if household else make_object
     for s, cats in enumerate(scene_categories(n_scenes, rng, names)):
         camera = D435_640 if s % 2 == 0 else D435_1280
         for attempt in range(20):  # three big objects may not fit the table: draw again

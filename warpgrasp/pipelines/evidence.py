@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..models.grasping.model_free import horizontal_frame
+
 # Categories whose top is closed: an object whose inside is in view is none of them.
 CLOSED_TOP = frozenset({"can", "box", "bottle"})
 OPEN_INSIDE = 0.2  # inward-facing share of the side points above which the top is open
@@ -21,15 +23,7 @@ IN_VIEW_HIDDEN = 0.05  # an outline at most this much not its own (clouds.hidden
 def plane_frame_extents(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """An upright oriented box around a cloud: pose (4, 4) with z = up, x = principal horizontal
     axis, origin at the box centre; and extents (3,)."""
-    up = up / np.linalg.norm(up)
-    centred = points - points.mean(0)
-    flat = centred - np.outer(centred @ up, up)
-    cov = flat.T @ flat
-    _, vecs = np.linalg.eigh(cov)
-    x = vecs[:, -1] - (vecs[:, -1] @ up) * up
-    x /= np.linalg.norm(x)
-    y = np.cross(up, x)
-    rot = np.column_stack([x, y, up])
+    rot = horizontal_frame(points, up)
     local = points @ rot
     lo, hi = local.min(0), local.max(0)
     pose = np.eye(4)
@@ -55,8 +49,7 @@ def observed_size(
 def footprint(points: np.ndarray, up: np.ndarray) -> tuple[float, float]:
     """The long and the short horizontal span of a cloud (2-98 percentiles along its principal
     horizontal axes), metres."""
-    pose, _ = plane_frame_extents(points, up)
-    local = points @ pose[:3, :2]  # (P, 2) along the principal horizontal axes
+    local = points @ horizontal_frame(points, up)[:, :2]  # (P, 2) along the principal axes
     span = np.percentile(local, 98, axis=0) - np.percentile(local, 2, axis=0)
     return float(span.max()), float(span.min())
 

@@ -11,7 +11,7 @@ import numpy as np
 from ..models.grasping.collision import below_plane, box_counts, colliding_counts
 from ..models.grasping.demonstration import Demonstration, transfer
 from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, box_corners, points_in_box
-from ..models.grasping.model_free import model_free_grasps, narrowest_span
+from ..models.grasping.model_free import CLEARANCE_M, model_free_grasps, narrowest_span
 from .clouds import voxel_downsample
 from .shape import ShapedObject
 
@@ -57,7 +57,7 @@ def geometric_grasps(
     points: np.ndarray,
     up: np.ndarray,
     gripper: Gripper,
-    margin: float = 0.01,
+    margin: float = CLEARANCE_M,
     view: np.ndarray | None = None,
 ) -> list[Candidate]:
     """Model-free grasps from an object's points (see model_free.py): from above, from the
@@ -71,6 +71,11 @@ def geometric_grasps(
 
 def is_geometric(c: Candidate) -> bool:
     return c.source.startswith("geometric")
+
+
+def _up_or_camera(up: np.ndarray | None) -> np.ndarray:
+    """The table's up, or without a table the camera's -y."""
+    return up if up is not None else np.array([0.0, -1.0, 0.0])
 
 
 def _poses_widths(cands: list[Candidate]) -> tuple[np.ndarray, np.ndarray]:
@@ -128,12 +133,7 @@ class GraspStage:
     ) -> list[Candidate]:
         """Model-free grasps of ``points``; without a table, "up" is the camera's -y.
         ``view_dir`` for the points of a partial view (what was seen, not a completed shape)."""
-        return geometric_grasps(
-            points,
-            up if up is not None else np.array([0.0, -1.0, 0.0]),
-            self.gripper,
-            view=view_dir,
-        )
+        return geometric_grasps(points, _up_or_camera(up), self.gripper, view=view_dir)
 
     def grasps(
         self,
@@ -178,16 +178,16 @@ class GraspStage:
         object is wider than the stroke everywhere (its completed shape, or what was seen), or
         grasps exist within the stroke but every one is blocked. The same inputs as
         ``grasps``: the completed shape when fitted, else what was seen."""
-        up_ = up if up is not None else np.array([0.0, -1.0, 0.0])
-        fitted = obj.fit is not None
-        pts = obj.fit.completed if obj.fit is not None else obj.cloud.points
-        span = narrowest_span(pts, up_, None if fitted else view_dir)
+        if obj.fit is not None:
+            shape, span = "completed shape", narrowest_span(obj.fit.completed, _up_or_camera(up))
+        else:
+            shape = "seen part"
+            span = narrowest_span(obj.cloud.points, _up_or_camera(up), view_dir)
         stroke = self.gripper.stroke_m
-        shape = "completed shape" if fitted else "seen part"
-        if span + 0.01 > stroke:
+        if span + CLEARANCE_M > stroke:
             return (
                 f"too wide to close across: its {shape} spans at least {span * 1000:.0f} mm at "
-                f"every angle, {(span + 0.01) * 1000:.0f} mm with the fingers' clearance, and "
+                f"every angle, {(span + CLEARANCE_M) * 1000:.0f} mm with the fingers' clearance, and "
                 f"the {self.gripper.name} opens {stroke * 1000:.0f} mm; no grasp on a rim or "
                 "edge was clear either"
             )
@@ -262,7 +262,7 @@ class GraspStage:
         hits = colliding_counts(shifted, np.repeat(widths, len(steps)), self.gripper, obstacles)
         hits = hits.reshape(len(cands), len(steps))
         out = []
-        for c, row, k in zip(cands, hits, range(len(cands)), strict=True):
+        for k, (c, row) in enumerate(zip(cands, hits, strict=True)):
             ok = np.flatnonzero(row <= self.config.collision_points)
             if len(ok):
                 j = int(ok[0])

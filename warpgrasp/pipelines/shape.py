@@ -97,8 +97,8 @@ class NamingConfig:
     # the annotated real frames: rescued fits came from 3.6-4.7 mm; out-of-category objects
     # at 8-10 mm cost a full search each for nothing)
     retry_below_mm: float = 6.0
-    # the shape cues of evidence.py: an object whose inside is in view is no can, box or
-    # bottle; one whose footprint is elongated is no upright can
+    # the shape cues of evidence.py (ruled_out_by_shape): an object whose inside is in view is
+    # no can, box or bottle; one in full view whose footprint is elongated no can, bowl or plate
     shape_cues: bool = True
     # the finalists' refinement of their quick fit (None: the stage's full fit config)
     refine_fit: FitConfig | None = REFINE_FIT
@@ -113,6 +113,23 @@ class ShapedObject:
     fit: ShapeFit | None  # None: no category explained it
     box_pose: np.ndarray | None = None  # (4, 4) oriented box on the table, for unknown objects
     box_extents: np.ndarray | None = None
+
+
+def ruled_out_by_shape(
+    obj: ObjectCloud, up: np.ndarray, plane_offset: float | None
+) -> frozenset[str]:
+    """The categories the shape cues of evidence.py rule out: no can, box or bottle where the
+    inside is in view; no can, bowl or plate where the footprint is elongated, judged only
+    for an object in full view (not one cut by the image's edge or another object: a plate
+    half out of the image spans 3.7:1)."""
+    out: frozenset[str] = frozenset()
+    if plane_offset is not None:
+        inside = inside_share(obj.points, up, plane_offset)
+        if inside is not None and inside >= OPEN_INSIDE:
+            out |= CLOSED_TOP
+    if obj.hidden <= IN_VIEW_HIDDEN and round_footprint_ruled_out(obj.points, up):
+        out |= ROUND
+    return out
 
 
 class ShapeStage:
@@ -229,16 +246,8 @@ class ShapeStage:
                 continue
             size = observed_size(obj.points, up, plane_offset)
             cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, size)]
-            if self.naming.shape_cues and up is not None and plane_offset is not None:
-                inside = inside_share(obj.points, up, plane_offset)
-                if inside is not None and inside >= OPEN_INSIDE:  # its inside is in view
-                    cands = [c for c in cands if c not in CLOSED_TOP]
-            # only an object in full view shows its footprint (not one cut by the image's edge
-            # or another object: a plate half out of the image spans 3.7:1)
-            in_view = obj.hidden <= IN_VIEW_HIDDEN
-            if self.naming.shape_cues and up is not None and in_view:
-                if round_footprint_ruled_out(obj.points, up):
-                    cands = [c for c in cands if c not in ROUND]
+            if self.naming.shape_cues and up is not None:
+                cands = [c for c in cands if c not in ruled_out_by_shape(obj, up, plane_offset)]
             if not cands:  # no category comes in its size: nothing explains it
                 result[i] = self._unknown(replace(obj, score=0.0), "unknown", up)
             shortlist += [(i, c) for c in cands]

@@ -23,6 +23,14 @@ SIDE_DIRECTIONS = 8
 RIM_AZIMUTHS = 8
 RIM_WIDTH_M = 0.03  # the opening across a rim: walls up to ~15 mm thick fit between the pads
 RIM_BAND_M = 0.015  # the points this far below the top are the rim
+CLEARANCE_M = 0.01  # a grasp opens this much wider than the span it closes across
+
+
+def _directions(rot: np.ndarray, count: int, turn: float) -> np.ndarray:
+    """``count`` horizontal unit vectors (count, 3) evenly over ``turn`` radians, from the
+    first column of ``rot`` (a horizontal_frame) towards its second."""
+    angles = np.arange(count) * turn / count
+    return np.outer(np.cos(angles), rot[:, 0]) + np.outer(np.sin(angles), rot[:, 1])
 
 
 def _span(values: np.ndarray) -> tuple[float, float]:
@@ -84,7 +92,7 @@ def model_free_grasps(
     points: np.ndarray,
     up: np.ndarray,
     gripper: Gripper,
-    margin: float = 0.01,
+    margin: float = CLEARANCE_M,
     view: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, float, str]]:
     """Grasp candidates (pose (4, 4) gripper -> points' frame, opening width, family) for an
@@ -94,7 +102,7 @@ def model_free_grasps(
     if len(points) < 10:
         return []
     rot = horizontal_frame(points, up)
-    x, y, up = rot[:, 0], rot[:, 1], rot[:, 2]
+    up = rot[:, 2]
     heights = points @ up
     bottom, top = _span(heights)
     tall = top - bottom
@@ -104,8 +112,7 @@ def model_free_grasps(
     # from above: pads half a pad deep below the top, or 60% of a low object's height
     depth = min(gripper.pad_depth_m / 2 + 0.01, tall * 0.6)
     tops = []
-    for yaw in np.arange(TOP_YAWS) * np.pi / TOP_YAWS:
-        closing = np.cos(yaw) * x + np.sin(yaw) * y
+    for closing in _directions(rot, TOP_YAWS, np.pi):
         along = np.cross(up, closing)
         lo, hi = _span(points @ closing)
         width = span_across(closing, lo, hi, hidden) + margin
@@ -128,9 +135,7 @@ def model_free_grasps(
     # from the side: the pads' centre half a pad in from the near face, at mid-height (and
     # high enough that the fingers, pad_width across, keep off what the object stands on)
     height = max((bottom + top) / 2, bottom + gripper.pad_width_m / 2 + 0.005)
-    for k in range(SIDE_DIRECTIONS):
-        phi = 2 * np.pi * k / SIDE_DIRECTIONS
-        approach = np.cos(phi) * x + np.sin(phi) * y
+    for approach in _directions(rot, SIDE_DIRECTIONS, 2 * np.pi):
         closing = np.cross(up, approach)
         lo, hi = _span(points @ closing)
         width = span_across(closing, lo, hi, hidden) + margin
@@ -149,9 +154,7 @@ def model_free_grasps(
         centre = np.median(band, axis=0)
         centre = centre - (centre @ up) * up
         rim_depth = min(gripper.pad_depth_m / 2 + 0.005, tall * 0.6)
-        for k in range(RIM_AZIMUTHS):
-            phi = 2 * np.pi * k / RIM_AZIMUTHS
-            radial = np.cos(phi) * x + np.sin(phi) * y
+        for radial in _directions(rot, RIM_AZIMUTHS, 2 * np.pi):
             edge = float(np.percentile((band - centre) @ radial, 98))
             if edge < RIM_WIDTH_M:  # a narrow object: the top grasps take it whole
                 continue
@@ -166,8 +169,5 @@ def narrowest_span(points: np.ndarray, up: np.ndarray, view: np.ndarray | None =
     open, less its clearance, to take it from above."""
     rot = horizontal_frame(points, up)
     hidden = hidden_depth(points, rot[:, 2], view) if view is not None else None
-    spans = []
-    for yaw in np.arange(TOP_YAWS) * np.pi / TOP_YAWS:
-        closing = np.cos(yaw) * rot[:, 0] + np.sin(yaw) * rot[:, 1]
-        spans.append(span_across(closing, *_span(points @ closing), hidden))
-    return float(min(spans))
+    closings = _directions(rot, TOP_YAWS, np.pi)
+    return min(span_across(c, *_span(points @ c), hidden) for c in closings)
