@@ -49,6 +49,9 @@ SYNONYMS = {
     "tray": "open_box",
     "bin": "open_box",
     "container": "open_box",
+    "mug tree": "mug_tree",
+    "mug rack": "mug_tree",
+    "mug stand": "mug_tree",
 }
 
 
@@ -231,7 +234,9 @@ class ShapeStage:
         allowed = (
             [c for c in (self.category_for(x) for x in classes) if c]
             if classes
-            else list(self.fitters)
+            else [
+                c for c, f in self.fitters.items() if f.model.metadata.get("named_by_default", True)
+            ]
         )
         result: dict[int, ShapedObject] = {}
         named: list[tuple[int, str]] = []  # objects whose category the detector gave

@@ -276,6 +276,50 @@ def open_box(rng: np.random.Generator) -> trimesh.Trimesh:
     return _centre_height(mesh)
 
 
+def mug_tree(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A mug tree (a stand mugs hang on by their handles): a round base 12-18 cm across, a post
+    20-35 cm tall and 1.8-3.2 cm thick, and one to three branches 7-12 cm long, 7-11 mm thick,
+    rising 15-45 degrees. Branch 0, the highest, points along +x (the one a demonstration uses);
+    the others point elsewhere, lower down. Measured on the real tree in ../shared/data/clouds:
+    a post about 30 cm tall with one branch at 21 cm reaching about 5 cm past the post."""
+    base_r = rng.uniform(0.06, 0.09)
+    base_t = rng.uniform(0.01, 0.02)
+    post_r = rng.uniform(0.009, 0.016)
+    height = rng.uniform(0.20, 0.35)
+    parts = [
+        trimesh.creation.cylinder(
+            radius=base_r, height=base_t, sections=SECTIONS
+        ).apply_translation([0.0, 0.0, base_t / 2]),
+        trimesh.creation.cylinder(radius=post_r, height=height, sections=12).apply_translation(
+            [0.0, 0.0, height / 2]
+        ),
+    ]
+    branches = int(rng.integers(1, 4))
+    azimuths = [0.0, *np.sort(rng.uniform(0.6, 2 * np.pi - 0.6, size=branches - 1))]
+    for k, azimuth in enumerate(azimuths):
+        top = height * (rng.uniform(0.72, 0.9) if k == 0 else rng.uniform(0.45, 0.7))
+        rise = np.deg2rad(rng.uniform(15.0, 45.0))
+        length = rng.uniform(0.07, 0.12)
+        s = np.linspace(0.0, 1.0, 8)[:, None]
+        path = np.hstack(
+            [s * length * np.cos(rise), np.zeros_like(s), top + s * length * np.sin(rise)]
+        )
+        radius = rng.uniform(0.0035, 0.0055)
+        branch = tube(path, (radius, radius), sides=8)
+        branch.apply_transform(trimesh.transformations.rotation_matrix(azimuth, [0.0, 0.0, 1.0]))
+        parts.append(branch)
+    walls = []
+    for part in parts:
+        verts, faces = trimesh.remesh.subdivide_to_size(
+            part.vertices, part.faces, max_edge=0.02, max_iter=8
+        )
+        walls.append(trimesh.Trimesh(verts, faces))
+    mesh = trimesh.util.concatenate(walls)
+    assert isinstance(mesh, trimesh.Trimesh)
+    mesh.merge_vertices()
+    return _centre_height(mesh)
+
+
 # What real objects of each category measure standing upright (metres): height, the larger
 # horizontal extent (handles included) and, where it separates categories, height / width
 # (a bowl is deeper than a plate, a cup or mug deeper than a bowl: a 12 x 4.9 cm bowl was
@@ -295,6 +339,7 @@ SIZE_PRIORS: dict[str, dict[str, tuple[float, float]]] = {
     "can": {"height": (0.04, 0.24), "width": (0.05, 0.13)},
     "box": {"height": (0.03, 0.25), "width": (0.05, 0.30)},
     "open_box": {"height": (0.05, 0.15), "width": (0.12, 0.35)},
+    "mug_tree": {"height": (0.18, 0.45), "width": (0.10, 0.30)},
 }
 
 GENERATORS: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
@@ -306,6 +351,7 @@ GENERATORS: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
     "can": can,
     "box": box,
     "open_box": open_box,
+    "mug_tree": mug_tree,
 }
 
 # Seed ranges: the bundled models learn from seeds [0, TRAIN_SEEDS); tests and benchmarks draw

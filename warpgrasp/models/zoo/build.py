@@ -14,6 +14,16 @@ from ..shape import procedural
 from ..shape.learning import LearnConfig, learn_shape_model
 from . import ZOO_DIR
 
+# Categories whose canonical shape is chosen, not searched for: a mug tree with one branch
+# (seed 3, mid-sized), so that CPD carries that branch onto an instance's highest one (branch 0,
+# the one the bundled placement uses) and leaves extra branches unmatched; a canonical with three
+# branches warped onto a one-branch tree squeezed its post (measured on the mean shape).
+CANONICAL = {"mug_tree": "3"}
+# Categories an object is named as only when asked for (``classes``, or a placement's parent):
+# a mug tree among the candidates of every object cost a name on the annotated real frames
+# (22 -> 21 of 30 right) and time, and no real frame has one.
+NOT_NAMED_BY_DEFAULT = {"mug_tree"}
+
 
 def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> None:
     for category in categories:
@@ -27,12 +37,14 @@ def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> No
                 bar.set_postfix_str(stage.split(" (")[0])
                 bar.refresh()
 
-            model = learn_shape_model(meshes, category, LearnConfig(), progress=progress)
+            config = LearnConfig(canonical=CANONICAL.get(category, LearnConfig().canonical))
+            model = learn_shape_model(meshes, category, config, progress=progress)
         model.metadata["procedural_seeds"] = [0, num_meshes]
         model.metadata["size_prior_m"] = {
             k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
         }
         model.metadata["learn_seconds"] = round(time.perf_counter() - t0, 1)
+        model.metadata["named_by_default"] = category not in NOT_NAMED_BY_DEFAULT
         out = model.save(ZOO_DIR / f"{category}.npz")
         print(
             f"{category}: {out} ({out.stat().st_size / 1e6:.2f} MB, {time.perf_counter() - t0:.0f} s)"
@@ -70,6 +82,18 @@ def build_demos(categories: list[str]) -> None:
         )
 
 
+def build_place_demos() -> None:
+    """Write the bundled placement demonstrations to models/zoo/place_demos/."""
+    from . import load_model
+    from .place_demos import PLACE_DEMO_DIR, TASKS, build_bundled_placement
+
+    PLACE_DEMO_DIR.mkdir(exist_ok=True)
+    for task, (child, parent) in TASKS.items():
+        demo = build_bundled_placement(task, load_model(child), load_model(parent))
+        demo.save(PLACE_DEMO_DIR / f"{task}.npz")
+        print(f"{task}: {demo.num_points} contact points")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("categories", nargs="*", default=sorted(procedural.GENERATORS))
@@ -85,6 +109,7 @@ def main() -> None:
     if not args.demos_only:
         build(args.categories, args.meshes)
     build_demos(args.categories)
+    build_place_demos()
 
 
 if __name__ == "__main__":
