@@ -1,0 +1,146 @@
+"""Placement by interaction warping: the demonstration file, its transfer to moved and resized
+instances, the overlap check and refinement, and the bundled demonstrations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from warpgrasp.models.placing.contact import TOLERANCE_M, Contact, Surface
+from warpgrasp.models.placing.demonstration import (
+    PlaceDemonstration,
+    PlaceDemonstrationError,
+    record_placement,
+    transfer_placement,
+)
+from warpgrasp.models.shape.rotations import axis_angle
+from warpgrasp.models.zoo import load_model
+from warpgrasp.models.zoo.place_demos import TASKS, child_pose_at_rest, load_bundled_placements
+
+
+def _pose(rotation: np.ndarray, position) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, position
+    return pose
+
+
+def _box_surface(extents, centre, count=20000) -> Surface:
+    mesh = trimesh.creation.box(extents=extents)
+    mesh.apply_translation(centre)
+    return Surface.from_mesh(mesh.vertices, mesh.faces, count)
+
+
+@pytest.fixture(scope="module")
+def mug_on_bowl_parts():
+    """A bowl resting on a mug (the canonical shapes), recorded as a demonstration."""
+    bowl, mug = load_model("bowl"), load_model("mug")
+    pose, pre = child_pose_at_rest("bowl_on_mug", bowl, mug)
+    demo = record_placement(
+        "t", "bowl", "mug", bowl.instance_points() @ pose[:3, :3].T + pose[:3, 3], pose, np.ones(3),
+        mug.instance_points(), np.eye(4), pre,
+    )  # fmt: skip
+    return bowl, mug, pose, demo
+
+
+def test_transfer_follows_the_parent_and_ignores_where_the_child_was(mug_on_bowl_parts):
+    bowl, mug, demo_pose, demo = mug_on_bowl_parts
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        parent_pose = _pose(axis_angle([0, 0, 1], rng.uniform(0, 6.3)), rng.uniform(-0.3, 0.3, 3))
+        child_pose = _pose(
+            axis_angle(rng.normal(size=3), rng.uniform(0, 3.1)), rng.uniform(-0.3, 0.3, 3)
+        )
+        pred = transfer_placement(
+            demo, bowl.instance_points() @ child_pose[:3, :3].T + child_pose[:3, 3], child_pose,
+            mug.instance_points() @ parent_pose[:3, :3].T + parent_pose[:3, 3], parent_pose,
+        )  # fmt: skip
+        want = parent_pose @ demo_pose
+        assert np.abs(pred.pose - want).max() < 1e-6
+        assert np.abs(pred.motion @ child_pose - want).max() < 1e-6
+        assert pred.residual_m < 1e-6
+        # the pre-place pose is 6 cm above the target, whatever the parent's yaw
+        assert np.allclose(pred.pre_place[:3, 3] - pred.pose[:3, 3], [0, 0, 0.06], atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [0.8, 1.3])
+def test_a_resized_child_is_refined_to_rest_on_the_parent(mug_on_bowl_parts, size):
+    """Metric offsets leave a resized bowl off where it would rest on the mug's rim (measured:
+    7 mm above at 0.8x, 4.6 mm into it at 1.3x); after the refinement it is out of the rim and
+    at most a centimetre above it."""
+    bowl, mug, _, demo = mug_on_bowl_parts
+    verts, faces = bowl.instance_mesh()
+    child = bowl.instance_points() * size  # the same bowl resized, at the origin
+    pred = transfer_placement(demo, child, np.eye(4), mug.instance_points(), np.eye(4))
+    at = lambda pose: Surface.from_mesh(verts * size @ pose[:3, :3].T + pose[:3, 3], faces, 20000)  # noqa: E731
+    parent = Surface.from_mesh(*mug.instance_mesh(), 20000)
+    offset = Contact(at(pred.pose), parent).separate()
+    refined = pred.pose.copy()
+    refined[:3, 3] += offset
+    after = Contact(at(refined), parent)
+    assert after.penetration_m() <= TOLERANCE_M
+    assert after.travel_until_contact(np.array([0, 0, -1.0])) < 0.012
+    assert np.linalg.norm(offset) < 0.01
+
+
+def test_file_round_trip_and_bad_files(tmp_path, mug_on_bowl_parts):
+    demo = mug_on_bowl_parts[3]
+    path = demo.save(tmp_path / "d.npz")
+    back = PlaceDemonstration.load(path)
+    assert (back.name, back.child, back.parent) == ("t", "bowl", "mug")
+    assert np.array_equal(back.parent_indices, demo.parent_indices)
+    assert np.allclose(back.child_offsets, demo.child_offsets)
+    assert not list(tmp_path.glob("*.partial"))
+    with pytest.raises(PlaceDemonstrationError, match="not found"):
+        PlaceDemonstration.load(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(PlaceDemonstrationError, match="not a readable"):
+        PlaceDemonstration.load(tmp_path / "junk.npz")
+    arrays = dict(np.load(path))
+    arrays["child_offsets"] = arrays["child_offsets"][:, :3]
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(PlaceDemonstrationError, match="child_offsets"):
+        PlaceDemonstration.load(tmp_path / "bad.npz")
+    arrays = dict(np.load(path))
+    del arrays["parent_indices"]
+    np.savez(tmp_path / "bad2.npz", **arrays)
+    with pytest.raises(PlaceDemonstrationError, match="missing"):
+        PlaceDemonstration.load(tmp_path / "bad2.npz")
+
+
+def test_recording_needs_the_child_on_the_parent():
+    bowl, mug = load_model("bowl"), load_model("mug")
+    far = _pose(np.eye(3), [0.5, 0.0, 0.0])
+    with pytest.raises(PlaceDemonstrationError, match="within 3 cm"):
+        record_placement(
+            "t", "bowl", "mug", bowl.instance_points() + far[:3, 3], far, np.ones(3),
+            mug.instance_points(), np.eye(4), np.zeros(3),
+        )  # fmt: skip
+
+
+def test_overlap_depth_and_separation():
+    floor = _box_surface([0.3, 0.3, 0.0015], [0, 0, 0])  # a 1.5 mm tray floor
+    # a block 3 mm above it is outside, though the floor's far side is about as near as its top
+    above = Contact(_box_surface([0.05, 0.05, 0.05], [0, 0, 0.00075 + 0.003 + 0.025]), floor)
+    assert above.penetration_m() == 0.0
+    block = _box_surface([0.05, 0.05, 0.05], [0, 0, 0.03])
+    slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])  # top at 10 mm: 5 mm into the block
+    contact = Contact(block, slab)
+    assert 0.003 < contact.penetration_m() < 0.0065
+    offset = contact.separate()
+    assert offset[2] > 0.003 and np.abs(offset[:2]).max() < 0.002  # straight up, about 5 mm
+    assert contact.penetration_m(offset) <= TOLERANCE_M
+    # resting: it can be lowered by the gap and no further
+    lifted = Contact(_box_surface([0.05, 0.05, 0.05], [0, 0, 0.045]), slab)
+    assert abs(lifted.travel_until_contact(np.array([0, 0, -1.0])) - 0.01) < 0.0015
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_bundled_demonstrations_fit_their_models(task):
+    demos = {d.name: d for d in load_bundled_placements()}
+    demo = demos[task]
+    child, parent = TASKS[task]
+    assert (demo.child, demo.parent) == (child, parent)
+    assert demo.child_neighbours.max() < load_model(child).num_points
+    assert demo.parent_indices.max() < load_model(parent).num_points
+    assert 20 <= demo.num_points <= 100

@@ -1,0 +1,156 @@
+"""Contact between two fitted objects: which points of one lie inside the other, and the
+smallest translation that takes the child out of the parent (the original method has no such
+check: a predicted mug can end up with the branch through its wall).
+
+Depth is read off the nearest surface points and their outward normals, both ways (child points
+in the parent, parent points in the child), on points sampled on the fits' warped meshes with
+their faces' normals. Dense enough samples tell the two sides of a 2 mm wall apart; the
+placement models' walls are 2-8 mm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+TOLERANCE_M = 0.001  # depth below this is contact, not interpenetration
+NEAR_SURFACE_M = 0.005  # depth is read only this close to the other's surface (walls are 2-8 mm)
+NEIGHBOURS = 8  # nearest surface points whose tangent planes are tried
+EDGE_SLACK_M = 0.003  # ... those at most this much farther than the nearest
+POINTS = 20000  # surface points per object: about 2 mm apart on a 30 cm box
+
+
+@dataclass(frozen=True)
+class Surface:
+    """An object's surface as points (N, 3) with outward normals (N, 3), in one frame."""
+
+    points: np.ndarray
+    normals: np.ndarray
+
+    @classmethod
+    def from_mesh(
+        cls, vertices: np.ndarray, faces: np.ndarray, count: int = POINTS, seed: int = 0
+    ) -> Surface:
+        """``count`` points sampled evenly on a mesh, each with its face's normal (a fitted
+        instance's warped mesh: the normals follow the warp)."""
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        points, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+        return cls(np.asarray(points), np.asarray(mesh.face_normals[face]))
+
+    def thinned(self, count: int = POINTS) -> Surface:
+        if len(self.points) <= count:
+            return self
+        pick = np.linspace(0, len(self.points) - 1, count).astype(int)
+        return Surface(self.points[pick], self.normals[pick])
+
+    def moved(self, offset: np.ndarray) -> Surface:
+        return Surface(self.points + offset, self.normals)
+
+
+def _depths(points: np.ndarray, surface: Surface, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance of points (P, 3) to a surface (negative inside) and the normals there.
+
+    Inside where the point lies behind the tangent plane of every one of its K nearest surface
+    points that is within EDGE_SLACK_M of the nearest: the nearest point alone misjudges points
+    off a rim or an edge (in front of one face, behind the other), and over a wall thinner than
+    the samples' spacing (a 1.5 mm tray floor) the far side's samples are about as near as the
+    near side's. The depth is the nearest of those planes. Conservative where faces meet in a
+    concave edge (a handle on a body): an overlap there may be missed. Points farther than
+    NEAR_SURFACE_M from the surface count as outside."""
+    signed = np.full(len(points), np.inf)
+    out_normals = np.zeros_like(points)
+    lo, hi = surface.points.min(0) - NEAR_SURFACE_M, surface.points.max(0) + NEAR_SURFACE_M
+    near = np.flatnonzero(((points >= lo) & (points <= hi)).all(axis=1))  # the rest is outside
+    if len(near) == 0:
+        return signed, out_normals
+    dist, idx = tree.query(points[near], k=NEIGHBOURS)  # (M, K)
+    normals = surface.normals[idx]  # (M, K, 3)
+    dots = np.einsum("mkj,mkj->mk", points[near, None, :] - surface.points[idx], normals)
+    voting = dist <= dist[:, :1] + EDGE_SLACK_M  # (M, K); the nearest always votes
+    inside = ((dots < 0) | ~voting).all(axis=1) & (dist[:, 0] <= NEAR_SURFACE_M)
+    depth = np.where(voting, np.abs(dots), np.inf)
+    best = np.argmin(depth, axis=1)  # (M,)
+    rows = np.arange(len(near))
+    signed[near] = np.where(
+        inside, -depth[rows, best], np.where(dist[:, 0] <= NEAR_SURFACE_M, dist[:, 0], np.inf)
+    )
+    out_normals[near] = normals[rows, best]
+    return signed, out_normals
+
+
+class Contact:
+    """Two surfaces, the child's free to translate: trees built once, queried at any offset
+    (a parent point seen from the child moved by t is the point minus t seen from the child)."""
+
+    def __init__(self, child: Surface, parent: Surface):
+        self.child, self.parent = child.thinned(), parent.thinned()
+        self._child_tree, self._parent_tree = (
+            cKDTree(self.child.points),
+            cKDTree(self.parent.points),
+        )
+
+    def depths(self, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distances of the moved child's points in the parent (C,) and of the parent's
+        points in the moved child (P,), with the normals there (C, 3), (P, 3)."""
+        d1, n1 = _depths(self.child.points + offset, self.parent, self._parent_tree)
+        d2, n2 = _depths(self.parent.points - offset, self.child, self._child_tree)
+        return d1, n1, d2, n2
+
+    def penetration_m(self, offset: np.ndarray | None = None) -> float:
+        """The deepest interpenetration at ``offset`` (3,), metres; 0 where they only touch."""
+        d1, _, d2, _ = self.depths(np.zeros(3) if offset is None else np.asarray(offset, float))
+        return float(max(0.0, -min(d1.min(), d2.min())))
+
+    def separate(self, iterations: int = 4) -> np.ndarray:
+        """A short translation (3,) of the child that leaves no interpenetration deeper than
+        TOLERANCE_M: the direction from Gauss-Newton on the linearised depths, the length the
+        least along it that clears them (the full Gauss-Newton steps overshot twofold on a
+        resized bowl on a mug: 10.5 mm for a 4.6 mm overlap)."""
+        offset = np.zeros(3)
+        for _ in range(iterations):
+            d1, n1, d2, n2 = self.depths(offset)
+            # a move t changes d1 by +t·n1 and d2 by -t·n2: rows of J t = -d for the inside points
+            in1, in2 = d1 < -TOLERANCE_M, d2 < -TOLERANCE_M
+            if not (in1.any() or in2.any()):
+                break
+            rows = np.vstack([n1[in1], -n2[in2]])  # (M, 3)
+            depth = np.concatenate([d1[in1], d2[in2]])  # (M,)
+            step = np.linalg.solve(rows.T @ rows + 1e-6 * np.eye(3), -rows.T @ depth)
+            length = float(np.linalg.norm(step))
+            if length < 1e-5:
+                break
+            offset = offset + step / length * self._clearing(offset, step / length, 1.5 * length)
+        return offset
+
+    def _clearing(self, offset: np.ndarray, direction: np.ndarray, longest: float) -> float:
+        """The least distance along ``direction`` from ``offset`` that clears the overlap, to
+        0.25 mm (``longest`` when none up to it does)."""
+        clear = lambda d: self.penetration_m(offset + direction * d) <= TOLERANCE_M  # noqa: E731
+        if not clear(longest):
+            return longest
+        lo, hi = 0.0, longest
+        while hi - lo > 0.00025:
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if clear(mid) else (mid, hi)
+        return hi
+
+    def travel_until_contact(
+        self, direction: np.ndarray, travel_m: float = 0.3, step_m: float = 0.004
+    ) -> float:
+        """How far the child can move along ``direction`` before it interpenetrates the parent
+        (it then rests on it), to 0.25 mm; ``travel_m`` when nothing is in the way."""
+        direction = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+        blocked = lambda d: self.penetration_m(direction * d) > TOLERANCE_M  # noqa: E731
+        free = 0.0
+        while free + step_m <= travel_m and not blocked(free + step_m):
+            free += step_m
+        if free + step_m > travel_m:
+            return travel_m
+        hit = free + step_m
+        while hit - free > 0.00025:
+            mid = (free + hit) / 2
+            free, hit = (free, mid) if blocked(mid) else (mid, hit)
+        return free

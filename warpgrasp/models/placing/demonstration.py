@@ -1,0 +1,265 @@
+"""One placement demonstration and its transfer to new instances (METHOD.md §3b).
+
+Recorded from both objects fitted at the demonstrated placement: where the child comes within
+3 cm of the parent, each kept parent point is stored as the index of its canonical parent point
+and as a "virtual point" riding on the child (its 10 nearest canonical child points and the
+offsets from them, in the child's frame). On new fitted instances the virtual points are rebuilt
+on the warped child and one Kabsch fit carries them onto the warped parent's points at the
+stored indices: that is the child's target pose.
+
+As in the original, the offsets are metric: scaling them with the new child measured no better
+on resized bowls on a mug (left 3.8 and 5.6 mm above resting at 0.8x and 1.3x, against 7.3 and
+0.8 mm); an overlap they leave is for the refinement (``predict.py``). Unlike the original, the
+file is plain arrays and JSON (no pickle) and the prediction carries its own residual.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..grasping.kabsch import kabsch
+
+PLACE_FORMAT_VERSION = 1
+CONTACT_M = 0.03  # child-parent pairs closer than this define the placement
+MAX_PAIRS = 100
+NEIGHBOURS = 10
+
+
+class PlaceDemonstrationError(ValueError):
+    """A placement demonstration file or request is malformed; the message says what."""
+
+
+@dataclass
+class PlaceDemonstration:
+    name: str
+    child: str  # child category (the object moved)
+    parent: str  # parent category (what it is placed on or in)
+    child_neighbours: np.ndarray  # (P, K) int: canonical child points each virtual point rides on
+    child_offsets: np.ndarray  # (P, K, 3): from them to the parent point, child frame, metres
+    parent_indices: np.ndarray  # (P,) int: canonical parent points the virtual points must meet
+    child_in_parent: np.ndarray  # (4, 4) the demonstrated child pose in the parent's frame
+    pre_place_m: np.ndarray  # (3,) where the last motion starts, from the target, parent frame
+    child_latent: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    child_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
+    parent_latent: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    parent_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_points(self) -> int:
+        return len(self.parent_indices)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        meta = {
+            **self.metadata,
+            "name": self.name,
+            "child": self.child,
+            "parent": self.parent,
+            "format_version": PLACE_FORMAT_VERSION,
+        }
+        tmp = path.with_name(path.name + ".partial")
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(
+                fh,
+                child_neighbours=self.child_neighbours.astype(np.int64),
+                child_offsets=self.child_offsets.astype(np.float64),
+                parent_indices=self.parent_indices.astype(np.int64),
+                child_in_parent=self.child_in_parent.astype(np.float64),
+                pre_place_m=self.pre_place_m.astype(np.float64),
+                child_latent=self.child_latent.astype(np.float64),
+                child_scale=self.child_scale.astype(np.float64),
+                parent_latent=self.parent_latent.astype(np.float64),
+                parent_scale=self.parent_scale.astype(np.float64),
+                metadata=np.array(json.dumps(meta, sort_keys=True)),
+            )
+        tmp.replace(path)  # never a half-written file under the real name
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> PlaceDemonstration:
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except FileNotFoundError:
+            raise PlaceDemonstrationError(f"placement demonstration not found: {path}") from None
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+            raise PlaceDemonstrationError(
+                f"{path}: not a readable placement demonstration ({exc})"
+            ) from None
+        need = (
+            "child_neighbours",
+            "child_offsets",
+            "parent_indices",
+            "child_in_parent",
+            "pre_place_m",
+            "metadata",
+        )
+        missing = [k for k in need if k not in arrays]
+        if missing:
+            raise PlaceDemonstrationError(f"{path}: missing {missing}")
+        try:
+            meta = json.loads(str(arrays["metadata"]))
+        except json.JSONDecodeError as exc:
+            raise PlaceDemonstrationError(f"{path}: metadata is not JSON ({exc})") from None
+        if int(meta.get("format_version", 0)) != PLACE_FORMAT_VERSION:
+            raise PlaceDemonstrationError(
+                f"{path}: format_version {meta.get('format_version')} is not {PLACE_FORMAT_VERSION}"
+            )
+        for k in ("name", "child", "parent"):
+            if k not in meta:
+                raise PlaceDemonstrationError(f"{path}: metadata lacks {k}")
+        nb, off, idx = arrays["child_neighbours"], arrays["child_offsets"], arrays["parent_indices"]
+        p = len(idx)
+        if p < 3 or idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer) or (idx < 0).any():
+            raise PlaceDemonstrationError(
+                f"{path}: parent_indices must be >= 3 non-negative integers"
+            )
+        if (
+            nb.ndim != 2
+            or nb.shape[0] != p
+            or not np.issubdtype(nb.dtype, np.integer)
+            or (nb < 0).any()
+        ):
+            raise PlaceDemonstrationError(
+                f"{path}: child_neighbours must be ({p}, K) non-negative integers"
+            )
+        if off.shape != (*nb.shape, 3):
+            raise PlaceDemonstrationError(
+                f"{path}: child_offsets must be {(*nb.shape, 3)}, got {off.shape}"
+            )
+        if arrays["child_in_parent"].shape != (4, 4) or arrays["pre_place_m"].shape != (3,):
+            raise PlaceDemonstrationError(
+                f"{path}: child_in_parent must be 4x4 and pre_place_m a 3-vector"
+            )
+        extra = {
+            k: v for k, v in meta.items() if k not in ("name", "child", "parent", "format_version")
+        }
+        get = lambda k, default: arrays[k].astype(np.float64) if k in arrays else default  # noqa: E731
+        return cls(
+            meta["name"],
+            meta["child"],
+            meta["parent"],
+            nb.astype(np.int64),
+            off.astype(np.float64),
+            idx.astype(np.int64),
+            arrays["child_in_parent"].astype(np.float64),
+            arrays["pre_place_m"].astype(np.float64),
+            get("child_latent", np.zeros(0)),
+            get("child_scale", np.ones(3)),
+            get("parent_latent", np.zeros(0)),
+            get("parent_scale", np.ones(3)),
+            extra,
+        )
+
+
+def _local(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points (N, 3) from the frame of interest into an object's frame (pose: object -> frame)."""
+    return (points - pose[:3, 3]) @ pose[:3, :3]
+
+
+def _farthest_point_order(points: np.ndarray, count: int) -> np.ndarray:
+    """Indices of ``count`` points (N, 3) spread by farthest-point sampling (from the first)."""
+    chosen = [0]
+    dist = np.linalg.norm(points - points[0], axis=1)
+    for _ in range(min(count, len(points)) - 1):
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(points - points[nxt], axis=1))
+    return np.asarray(chosen)
+
+
+def record_placement(
+    name: str,
+    child: str,
+    parent: str,
+    child_completed: np.ndarray,
+    child_pose: np.ndarray,
+    child_scale: np.ndarray,
+    parent_completed: np.ndarray,
+    parent_pose: np.ndarray,
+    pre_place_m: np.ndarray,
+    child_latent: np.ndarray | None = None,
+    parent_latent: np.ndarray | None = None,
+) -> PlaceDemonstration:
+    """A demonstration from both fitted objects at the placement, in one frame.
+
+    ``*_completed``: the fits' canonical points (N, 3) in that frame; ``*_pose``: object -> frame
+    (no scale); ``pre_place_m``: the start of the last motion minus the target, in that frame."""
+    child_completed = np.asarray(child_completed, np.float64)
+    parent_completed = np.asarray(parent_completed, np.float64)
+    dist, _ = cKDTree(child_completed).query(parent_completed, k=1)
+    near = np.flatnonzero(dist < CONTACT_M)
+    if len(near) < 3:
+        raise PlaceDemonstrationError(
+            f"the {child} comes within {CONTACT_M * 100:.0f} cm of the {parent} at {len(near)} "
+            "points (need 3): is it placed on it?"
+        )
+    kept = near[_farthest_point_order(parent_completed[near], MAX_PAIRS)]
+    _, nb = cKDTree(child_completed).query(parent_completed[kept], k=NEIGHBOURS)  # (P, K)
+    offsets = _local(parent_completed[kept], child_pose)[:, None, :] - _local(
+        child_completed[nb.ravel()], child_pose
+    ).reshape(*nb.shape, 3)
+    parent_pose = np.asarray(parent_pose, np.float64)
+    return PlaceDemonstration(
+        name,
+        child,
+        parent,
+        nb.astype(np.int64),
+        offsets,
+        kept.astype(np.int64),
+        np.linalg.inv(parent_pose) @ child_pose,
+        parent_pose[:3, :3].T @ np.asarray(pre_place_m, np.float64),
+        np.zeros(0) if child_latent is None else np.asarray(child_latent, np.float64),
+        np.asarray(child_scale, np.float64),
+        np.zeros(0) if parent_latent is None else np.asarray(parent_latent, np.float64),
+        np.ones(3),
+    )
+
+
+@dataclass
+class PlacementPrediction:
+    pose: np.ndarray  # (4, 4) the child's target pose (child -> frame)
+    motion: np.ndarray  # (4, 4) target pose · current pose⁻¹: what to do to the child
+    pre_place: np.ndarray  # (4, 4) the child's pose where the last motion starts
+    residual_m: float  # RMS of the Kabsch fit: how far the instances ask for another placement
+    demonstration: str
+
+
+def transfer_placement(
+    demo: PlaceDemonstration,
+    child_completed: np.ndarray,
+    child_pose: np.ndarray,
+    parent_completed: np.ndarray,
+    parent_pose: np.ndarray,
+) -> PlacementPrediction:
+    """Where the new child goes on the new parent (both fitted, in one frame)."""
+    if demo.child_neighbours.max() >= len(child_completed):
+        raise PlaceDemonstrationError(
+            f"placement demonstration {demo.name!r} indexes child point "
+            f"{demo.child_neighbours.max()} but the {demo.child} model has {len(child_completed)}"
+        )
+    if demo.parent_indices.max() >= len(parent_completed):
+        raise PlaceDemonstrationError(
+            f"placement demonstration {demo.name!r} indexes parent point "
+            f"{demo.parent_indices.max()} but the {demo.parent} model has {len(parent_completed)}"
+        )
+    local = _local(np.asarray(child_completed, np.float64), child_pose)  # (N, 3)
+    virtual = (local[demo.child_neighbours] + demo.child_offsets).mean(
+        axis=1
+    )  # (P, 3), child frame
+    target = np.asarray(parent_completed, np.float64)[demo.parent_indices]  # (P, 3)
+    pose = kabsch(virtual, target)
+    moved = virtual @ pose[:3, :3].T + pose[:3, 3]
+    residual = float(np.sqrt(np.mean(np.sum((moved - target) ** 2, axis=1))))
+    pre = pose.copy()
+    pre[:3, 3] += np.asarray(parent_pose, np.float64)[:3, :3] @ demo.pre_place_m
+    return PlacementPrediction(pose, pose @ np.linalg.inv(child_pose), pre, residual, demo.name)
