@@ -32,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.report import REPORT, SHARED_DATA, chamfer_mm, machine, table, write_section
+from bench.report import REPORT, SHARED_DATA, chamfer_mm, machine, table, wilson, write_section
 from warpgrasp.models.grasping.gripper import ROBOTIQ_2F85, grasp_frame
 from warpgrasp.models.shape.procedural import HELD_OUT_SEED_START
 from warpgrasp.models.zoo import available, load_model
@@ -53,17 +53,6 @@ from warpgrasp.synthetic import (
 
 METHODS = ("warped", "warped_top3", "fallback", "naive")
 YAW_PERIOD = {"mug": 360.0, "box": 180.0, "open_box": 180.0}  # others: symmetric about z
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate k/n."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
 
 
 RIM_GRASPABLE = {"mug", "cup", "bowl", "plate", "open_box"}  # thin walls fit any stroke

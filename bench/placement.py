@@ -1,0 +1,200 @@
+"""Placement success in pybullet (METHOD.md §3b's protocol), SYNTHETIC: held-out procedural
+instances of every category, observed as clean full clouds (2,000 surface points, 1 mm noise);
+the fits, the transfer of the one bundled demonstration per task and the refinement are the
+project's own code, the physics is pybullet's.
+
+Per trial: the parent stands upright at a random yaw; the child stands upright at a random yaw
+elsewhere, or is held tilted (roll and pitch within +-60 degrees); both are fitted (the parent
+upright, the child over all rotations when tilted); the child mesh is teleported by the
+predicted motion and let go. Success: touching the parent after 2 s, a bottle within 15 degrees
+of upright, and apart when flipped (no interpenetration). "clear at release" also needs the
+real meshes to overlap by at most 5 mm where the child is let go (a robot cannot push one
+object 2 cm into another; Bullet's depenetration forgives it).
+
+    python bench/placement.py [--trials 100] [--tasks mug_on_tree,bowl_on_mug,bottle_in_box]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.report import machine, table, wilson, write_section
+from warpgrasp.models.placing.contact import Contact, Surface
+from warpgrasp.models.placing.predict import predict_placement
+from warpgrasp.models.shape.inference import fit_shape
+from warpgrasp.models.shape.procedural import HELD_OUT_SEED_START, generate
+from warpgrasp.models.shape.rotations import axis_angle
+from warpgrasp.models.zoo import load_model
+from warpgrasp.models.zoo.place_demos import TASKS, load_bundled_placements
+from warpgrasp.placement_simulation import PlacementSimulator, PlaceTrialConfig
+
+INSTANCES = 20  # held-out meshes per category, cycled over the trials (V-HACD is cached per mesh)
+UP = np.array([0.0, 0.0, 1.0])
+CLEAR_M = 0.005
+
+
+def _pose(rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, position
+    return pose
+
+
+def _cloud(mesh: trimesh.Trimesh, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    pts = np.asarray(trimesh.sample.sample_surface(mesh, 2000, seed=int(rng.integers(2**31)))[0])
+    return pts @ pose[:3, :3].T + pose[:3, 3] + rng.normal(scale=0.001, size=pts.shape)
+
+
+def _overlap_m(
+    child: trimesh.Trimesh, child_pose: np.ndarray, parent: trimesh.Trimesh, parent_pose: np.ndarray
+) -> float:
+    """Deepest overlap of the real meshes at release (the same test the refinement uses)."""
+    c = Surface.from_mesh(
+        child.vertices @ child_pose[:3, :3].T + child_pose[:3, 3], child.faces, 20000
+    )
+    p = Surface.from_mesh(
+        parent.vertices @ parent_pose[:3, :3].T + parent_pose[:3, 3], parent.faces, 20000
+    )
+    return Contact(c, p).penetration_m()
+
+
+def run_task(task: str, trials: int, seed: int) -> dict[str, list]:
+    child_cat, parent_cat = TASKS[task]
+    demo = next(d for d in load_bundled_placements() if d.name == task)
+    child_model, parent_model = load_model(child_cat), load_model(parent_cat)
+    cfg = PlaceTrialConfig(max_tilt_deg=15.0 if child_cat == "bottle" else None)
+    sims: dict[tuple[int, int], PlacementSimulator] = {}
+    out: dict[str, list] = defaultdict(list)
+    for setting in ("upright", "tilted"):
+        for i in range(trials):
+            rng = np.random.default_rng([seed, sum(map(ord, task)), setting == "tilted", i])
+            ci, pi = i % INSTANCES, (i * 7 + 3) % INSTANCES
+            child = generate(child_cat, HELD_OUT_SEED_START + ci)
+            parent = generate(parent_cat, HELD_OUT_SEED_START + pi)
+            if (ci, pi) not in sims:
+                sims[ci, pi] = PlacementSimulator(child, parent, cfg)
+            parent_pose = _pose(
+                axis_angle(UP, rng.uniform(0, 2 * np.pi)), [0.0, 0.0, -parent.bounds[0, 2]]
+            )
+            rot = axis_angle(UP, rng.uniform(0, 2 * np.pi))
+            if setting == "tilted":
+                rot = (
+                    axis_angle([1, 0, 0], np.deg2rad(rng.uniform(-60, 60)))
+                    @ axis_angle([0, 1, 0], np.deg2rad(rng.uniform(-60, 60)))
+                    @ rot
+                )
+            child_pose = _pose(rot, [0.35, rng.uniform(-0.1, 0.1), 0.15])
+            t0 = time.perf_counter()
+            parent_cloud, child_cloud = (
+                _cloud(parent, parent_pose, rng),
+                _cloud(child, child_pose, rng),
+            )
+            parent_fit = fit_shape(parent_model, parent_cloud, up=UP, mode="upright")
+            child_fit = fit_shape(
+                child_model, child_cloud, up=UP, mode="upright" if setting == "upright" else "so3"
+            )
+            fit_s = time.perf_counter() - t0
+            for refine in (False, True):
+                placement = predict_placement(
+                    demo,
+                    child_fit,
+                    parent_fit,
+                    refine=refine,
+                    child_observed=child_cloud,
+                    parent_observed=parent_cloud,
+                )
+                target = placement.motion @ child_pose
+                result = sims[ci, pi].trial(parent_pose, target)
+                overlap = _overlap_m(child, target, parent, parent_pose)
+                key = f"{setting}/{'refined' if refine else 'transfer'}"
+                out[key].append(
+                    (result.success, result.success and overlap <= CLEAR_M, result.reason)
+                )
+                out[f"{key}/ms"].append((placement.seconds + placement.refine_seconds) * 1000)
+                out[f"{key}/moved_mm"].append(placement.refined_m * 1000)
+            out[f"{setting}/fit_s"].append(fit_s)
+            print(
+                f"{task} {setting} {i}: transfer {out[f'{setting}/transfer'][-1]}, refined {out[key][-1]}"
+                f" moved {out[f'{key}/moved_mm'][-1]:.1f} mm, fit {fit_s:.1f} s",
+                flush=True,
+            )
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--tasks", default=",".join(TASKS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args()
+    rows = []
+    for task in args.tasks.split(","):
+        out = run_task(task, args.trials, args.seed)
+        for setting in ("upright", "tilted"):
+            row: list[object] = [task, setting]
+            for method in ("transfer", "refined"):
+                res = out[f"{setting}/{method}"]
+                for col in (0, 1):
+                    k, n = sum(r[col] for r in res), len(res)
+                    lo, hi = wilson(k, n)
+                    row.append(f"{100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]")
+                fails = defaultdict(int)
+                for r in res:
+                    if not r[0]:
+                        fails[r[2]] += 1
+                row.append(", ".join(f"{v} {k}" for k, v in sorted(fails.items())) or "-")
+            row.append(
+                f"{np.median(out[f'{setting}/transfer/ms']):.1f} / {np.median(out[f'{setting}/refined/ms']):.0f}"
+            )
+            row.append(f"{np.median(out[f'{setting}/fit_s']):.2f}")
+            rows.append(row)
+            print(
+                table(
+                    [
+                        "task",
+                        "child",
+                        "IW",
+                        "IW clear",
+                        "IW failures",
+                        "refined",
+                        "refined clear",
+                        "refined failures",
+                        "ms",
+                        "fit s",
+                    ],
+                    [row],
+                ),
+                flush=True,
+            )
+    body = f"""## Placement (SYNTHETIC, pybullet): `bench/placement.py`
+
+{machine()}. Held-out procedural instances ({INSTANCES} of each category, seeds from the held-out
+range), clean full clouds (2,000 points, 1 mm noise), one bundled demonstration per task,
+{args.trials} trials per task and child setting, seed {args.seed}. "IW" is the transfer alone
+(as the original), "refined" adds the overlap refinement; "clear" also needs the real meshes to
+overlap by at most {CLEAR_M * 1000:.0f} mm at release. Rates with 95% Wilson intervals; ms: placement
+prediction after the fits, median (transfer / transfer + refinement); fit s: both fits, median.
+The original's figures (its own simulation, one demonstration, upright / tilted): mug on tree
+86 / 83, bowl on mug 82 / 84, bottle in box 62 / 60.
+
+{table(["task", "child", "IW", "IW clear", "IW failures", "refined", "refined clear", "refined failures", "ms", "fit s"], rows)}
+"""
+    if not args.no_write:
+        write_section("placement", body)
+    print(body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
