@@ -15,7 +15,7 @@ from starlette.testclient import TestClient
 
 from warpgrasp.frames import RGBDFrame
 from warpgrasp.models.grasping.gripper import load_gripper
-from warpgrasp.results import PredictOptions, PredictResult
+from warpgrasp.results import PlaceRequest, PredictOptions, PredictResult
 from warpgrasp.service.app import create_app
 from warpgrasp.settings import Settings
 
@@ -38,6 +38,7 @@ class StubPipeline:
         self.entered = threading.Event()
         self.fail: Exception | None = None
         self.user_demos: list[Any] = []
+        self.place_requests: list[PlaceRequest] = []
 
     def predict(self, frame: RGBDFrame, options: PredictOptions | None = None) -> PredictResult:
         self.frames.append(frame)
@@ -50,6 +51,16 @@ class StubPipeline:
 
     def set_user_demonstrations(self, demos: list[Any]) -> None:
         self.user_demos = list(demos)
+
+    def place(self, frame: RGBDFrame, request: PlaceRequest) -> Any:
+        """No objects in a stub frame: the child is never there (as the real stage says it)."""
+        from warpgrasp.pipelines.placement import PlacementError
+
+        self.frames.append(frame)
+        self.place_requests.append(request)
+        if self.fail is not None:
+            raise self.fail
+        raise PlacementError("child", f"no {request.child} in the frame (seen: nothing)")
 
 
 def stub_app(stub: StubPipeline, settings: dict[str, Any]) -> Any:

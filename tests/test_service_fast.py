@@ -312,3 +312,33 @@ def test_a_demonstration_another_process_saves_is_used_from_the_next_frame(tmp_p
         assert client.post("/predict", **frame).status_code == 200
         assert stub.user_demos == []
     assert models["version"]
+
+
+def place_form(request: Any) -> dict[str, Any]:
+    form = frame_form()
+    form["data"]["request"] = request if isinstance(request, str) else json.dumps(request)
+    return form
+
+
+def test_place_requests_are_checked_and_a_missing_child_is_a_422_naming_it() -> None:
+    with stub_service() as (client, stub):
+        r = client.post("/v1/place", **place_form({"child": "mug", "parent": "mug_tree"}))
+        assert r.status_code == 422 and r.json()["field"] == "child", r.text
+        assert "no mug in the frame" in r.json()["detail"]
+        assert stub.place_requests[-1].parent == "mug_tree"
+        for bad, where in [
+            ("{not json", "request"),
+            ({"child": "mug"}, "request.parent"),
+            ({"child": "mug", "parent": "mug_tree", "child_id": -1}, "request.child_id"),
+            ({"child": "mug", "parent": "mug_tree", "colour": "red"}, "request.colour"),
+        ]:
+            r = client.post("/v1/place", **place_form(bad))
+            assert r.status_code == 422 and r.json()["field"] == "request", (bad, r.text)
+            if where != "request":
+                assert r.json()["detail"].startswith(where), r.text
+        form = place_form({"child": "mug", "parent": "mug_tree"})
+        del form["data"]["request"]
+        assert client.post("/v1/place", **form).status_code == 422
+        stub.fail = RuntimeError("boom")
+        r = client.post("/v1/place", **place_form({"child": "mug", "parent": "mug_tree"}))
+        assert r.status_code == 500 and "boom" not in r.text

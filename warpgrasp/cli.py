@@ -182,6 +182,48 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_place(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .frames import FrameError, RGBDFrame
+    from .pipelines.factory import load_pipeline
+    from .pipelines.placement import PlacementError
+    from .results import PlaceRequest
+    from .settings import Settings, SettingsError
+
+    try:
+        frame = RGBDFrame.load(args.frame_dir)
+        settings = Settings.from_env()
+        request = PlaceRequest(
+            child=args.child, parent=args.parent, child_id=args.child_id, parent_id=args.parent_id,
+            demonstration=args.demonstration, refine=not args.no_refine,
+        )  # fmt: skip
+    except (FrameError, SettingsError) as exc:
+        raise CLIError(str(exc)) from None
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise CLIError(
+            f"--{'-'.join(map(str, err['loc'])).replace('_', '-')}: {err['msg']}"
+        ) from None
+    _, pipeline = load_pipeline(settings)
+    try:
+        result = pipeline.place(frame, request)
+    except PlacementError as exc:
+        raise CLIError(f"--{exc.field.replace('_', '-')}: {str(exc).split(': ', 1)[1]}") from None
+    text = result.model_dump_json(indent=1)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+        grasp = result.grasp.source if result.grasp else f"no grasp ({result.no_grasp_reason})"
+        print(
+            f"{result.child.label} {result.child.id} on {result.parent.label} {result.parent.id} by "
+            f"{result.demonstration}: score {result.score:.2f}, grasp {grasp}, "
+            f"{result.timings_ms['total_ms'] / 1000:.1f} s"
+        )
+    else:
+        print(text)
+    return 0
+
+
 def _demo_store(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from .pipelines.demonstrations import DemonstrationStore
     from .settings import Settings, SettingsError
@@ -598,6 +640,19 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-objects", type=int, default=None)
     pr.add_argument("--masks", action="store_true", help="include COCO RLE masks")
     pr.set_defaults(func=cmd_predict)
+
+    pl = sub.add_parser(
+        "place", help="where a child object goes on a parent in one saved frame (no server)"
+    )
+    pl.add_argument("frame_dir")
+    pl.add_argument("--child", required=True, help="the object to move: mug, bowl, bottle")
+    pl.add_argument("--parent", required=True, help="what it goes on: mug_tree, mug, open_box")
+    pl.add_argument("--child-id", type=int, help="this object of the frame is the child")
+    pl.add_argument("--parent-id", type=int, help="this object of the frame is the parent")
+    pl.add_argument("--demonstration", help="a placement demonstration by name")
+    pl.add_argument("--no-refine", action="store_true", help="the transfer alone, no overlap fix")
+    pl.add_argument("--json", help="write the result here (else print it)")
+    pl.set_defaults(func=cmd_place)
 
     f = sub.add_parser(
         "fit", help="fit a category model to one segmented cloud (N x 3 .npy, metres)"

@@ -213,3 +213,61 @@ class PredictResult(BaseModel):
 
 def _rigid(value: Any) -> np.ndarray:
     return parse_pose(value, "camera_to_world")
+
+
+class PlaceRequest(BaseModel):
+    """The ``request`` form field of ``POST /v1/place``: which child goes on which parent."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    child: str = Field(
+        description="the child's category or a synonym (mug, bowl, bottle)",
+        min_length=1,
+        max_length=100,
+    )
+    parent: str = Field(
+        description="the parent's category (mug_tree, mug, open_box)", min_length=1, max_length=100
+    )
+    child_id: int | None = Field(
+        default=None, ge=0, description="pick this object of the frame as the child"
+    )
+    parent_id: int | None = Field(default=None, ge=0, description="pick this object as the parent")
+    demonstration: str | None = Field(
+        default=None, max_length=200, description="a placement demonstration by name"
+    )
+    refine: bool = Field(
+        default=True, description="take the child out of the parent where the fits overlap"
+    )
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+
+
+class PlaceResult(BaseModel):
+    """Where the child goes, in the frame the objects are in (camera, and world with extrinsics).
+
+    The gripper's place pose is ``motion · grasp``: target · child⁻¹ · grasp."""
+
+    frame_id: str
+    child: ObjectResult
+    parent: ObjectResult
+    demonstration: str
+    target_pose: Pose = Field(description="the child's object frame at the placement -> camera")
+    target_pose_world: Pose | None = None
+    relative_pose: Pose = Field(description="the child's target in the parent's object frame")
+    motion: Pose = Field(
+        description="target · current⁻¹: the rigid motion of the child, camera frame"
+    )
+    grasp: Grasp | None = Field(
+        default=None, description="the pick grasp used (one that leaves the placement free)"
+    )
+    place_pose: Pose | None = Field(default=None, description="the gripper at the placement")
+    place_pose_world: Pose | None = None
+    pre_place_pose: Pose | None = Field(
+        default=None, description="the gripper where the last motion starts"
+    )
+    pre_place_pose_world: Pose | None = None
+    no_grasp_reason: str | None = None
+    score: float = Field(description="how sure: the fits' scores and the transfer's residual")
+    residual_m: float = Field(description="RMS of the transfer's Kabsch fit")
+    refined_m: float = Field(description="how far the refinement moved the child")
+    penetration_m: float = Field(description="deepest overlap of the fitted shapes at the target")
+    timings_ms: dict[str, float] = Field(default_factory=dict)

@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 
 from ..frames import CameraIntrinsics, RGBDFrame, encode_png, parse_pose
-from ..results import PredictOptions, PredictResult
+from ..results import PlaceRequest, PlaceResult, PredictOptions, PredictResult
 
 ImageLike = Any  # numpy array, PIL image, path, or encoded bytes
 
@@ -120,6 +120,21 @@ class _Core:
                 "options": opts.model_dump_json(exclude_defaults=True),
             },
         }
+
+    def place_request(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None,
+        camera: Any,
+        request: dict[str, Any],
+    ) -> dict[str, Any]:
+        req = PlaceRequest(**request)  # validate here: a typo fails before the upload
+        form = self.predict_request(color, depth, camera, {})
+        form["data"] = {
+            "camera": form["data"]["camera"],
+            "request": req.model_dump_json(exclude_defaults=True),
+        }
+        return form
 
     def demonstration_request(
         self,
@@ -251,6 +266,23 @@ class Client:
         req = self._core.predict_request(color, depth, camera, options)
         return PredictResult.model_validate(self._send("POST", "/predict", **req))
 
+    def place(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        *,
+        child: str,
+        parent: str,
+        **request: Any,
+    ) -> PlaceResult:
+        """Where ``child`` goes on ``parent`` in one frame: ``place(frame, child="mug",
+        parent="mug_tree")``. ``request``: child_id, parent_id, demonstration, refine, seed."""
+        req = self._core.place_request(
+            color, depth, camera, {"child": child, "parent": parent, **request}
+        )
+        return PlaceResult.model_validate(self._send("POST", "/v1/place", **req))
+
     def models(self) -> dict[str, Any]:
         return self._send("GET", "/v1/models")
 
@@ -344,6 +376,21 @@ class AsyncClient:
     ) -> PredictResult:
         req = self._core.predict_request(color, depth, camera, options)
         return PredictResult.model_validate(await self._send("POST", "/predict", **req))
+
+    async def place(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        *,
+        child: str,
+        parent: str,
+        **request: Any,
+    ) -> PlaceResult:
+        req = self._core.place_request(
+            color, depth, camera, {"child": child, "parent": parent, **request}
+        )
+        return PlaceResult.model_validate(await self._send("POST", "/v1/place", **req))
 
     async def models(self) -> dict[str, Any]:
         return await self._send("GET", "/v1/models")

@@ -12,8 +12,19 @@ import numpy as np
 from ..frames import RGBDFrame
 from ..models.grasping.demonstration import Demonstration
 from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper
+from ..models.placing.demonstration import PlaceDemonstration
 from ..models.shape.model import ShapeModel
-from ..results import Grasp, MaskRLE, Mesh, ObjectResult, Pose, PredictOptions, PredictResult
+from ..results import (
+    Grasp,
+    MaskRLE,
+    Mesh,
+    ObjectResult,
+    PlaceRequest,
+    PlaceResult,
+    Pose,
+    PredictOptions,
+    PredictResult,
+)
 from .clouds import backproject, voxel_downsample
 from .grasp import SCENE_VOXEL_M, GraspStage
 from .perception import Perception
@@ -44,6 +55,7 @@ class Pipeline:
             else bundled_demonstrations(list(shape_models))
         )
         self.grasps = GraspStage(demos, gripper)
+        self.placements: list[PlaceDemonstration] | None = None  # loaded on the first place()
 
     def set_user_demonstrations(self, demos: list[Demonstration]) -> None:
         """Replace the user demonstrations (bundled ones stay); one atomic swap, so a predict
@@ -54,6 +66,14 @@ class Pipeline:
         for d in demos:
             merged.setdefault(d.category, []).append(d)
         self.grasps.demos = merged
+
+    def place(self, frame: RGBDFrame, request: PlaceRequest) -> PlaceResult:
+        """Where ``request.child`` goes on ``request.parent`` in this frame (pipelines/placement)."""
+        from .placement import bundled_placements, place
+
+        if self.placements is None:
+            self.placements = bundled_placements()
+        return place(self, frame, request, self.placements)
 
     def predict(self, frame: RGBDFrame, options: PredictOptions | None = None) -> PredictResult:
         opts = options or PredictOptions()

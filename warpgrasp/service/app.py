@@ -36,7 +36,8 @@ from ..frames import (
     decode_depth,
     parse_pose,
 )
-from ..results import PredictOptions, PredictResult
+from ..pipelines.placement import PlacementError
+from ..results import PlaceRequest, PlaceResult, PredictOptions, PredictResult
 from ..settings import Settings
 from ..viewer import UPLOAD_PAGE
 from .limits import Admission, BodyLimitMiddleware
@@ -362,6 +363,20 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             frame = await _decode_frame(color, depth, CameraIntrinsics.from_json(camera))
         except FrameError as exc:
             return _error(422, str(exc), exc.field.split(".")[0])
+        outcome = await _in_pool(state.pipeline.predict, frame, opts)
+        if isinstance(outcome, Response):
+            return outcome
+        result: PredictResult = outcome
+        for name, ms in result.timings_ms.items():
+            state.metrics.stage.labels(name.removesuffix("_ms")).observe(ms / 1000)
+        for obj in result.objects:
+            state.metrics.objects.labels(obj.label).inc()
+        return frame, result
+
+    async def _in_pool(work: Callable[..., Any], *args: Any) -> Any:
+        """Admit, run ``work(*args)`` in the worker pool within the deadline: its result, or
+        the error response (503 busy, 504 deadline, 422 for a placement that cannot be
+        served, 500)."""
         if not state.admission.try_enter():
             wait = max(1, int(np.ceil(state.latency_s)))
             return _error(
@@ -372,7 +387,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         t_start = time.perf_counter()
         loop = asyncio.get_running_loop()
         try:
-            future = loop.run_in_executor(state.pool, state.pipeline.predict, frame, opts)
+            future = loop.run_in_executor(state.pool, work, *args)
         except BaseException:
             state.admission.leave()
             raise
@@ -381,24 +396,69 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         # the deadline instead, timed-out work piled up in the pool's unbounded queue)
         future.add_done_callback(lambda _: state.admission.leave())
         try:
-            result: PredictResult = await asyncio.wait_for(
-                asyncio.shield(future), state.settings.deadline_s
-            )
+            result = await asyncio.wait_for(asyncio.shield(future), state.settings.deadline_s)
         except asyncio.TimeoutError:
             return _error(
                 504, f"deadline of {state.settings.deadline_s} s exceeded (WARPGRASP_DEADLINE_S)"
             )
+        except PlacementError as exc:
+            return _error(422, str(exc), exc.field)
         except Exception:
-            log.exception("predict failed")
+            log.exception("%s failed", getattr(work, "__name__", "work"))
             return _error(
                 500, "internal error while processing the frame; the request id is in X-Request-ID"
             )
         state.latency_s = 0.8 * state.latency_s + 0.2 * (time.perf_counter() - t_start)
-        for name, ms in result.timings_ms.items():
-            state.metrics.stage.labels(name.removesuffix("_ms")).observe(ms / 1000)
-        for obj in result.objects:
-            state.metrics.objects.labels(obj.label).inc()
-        return frame, result
+        return result
+
+    @app.post(
+        "/v1/place",
+        response_model=PlaceResult,
+        tags=["place"],
+        responses={
+            413: {"description": "upload too large"},
+            422: {"description": "malformed input, or a child or parent not in the frame"},
+            503: {"description": "overloaded or not ready; retry after Retry-After seconds"},
+            504: {"description": "deadline exceeded"},
+        },
+    )
+    async def place(
+        color: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")],
+        depth: Annotated[
+            UploadFile, File(description="16-bit PNG aligned to color, 0 = no reading")
+        ],
+        camera: Annotated[
+            str, Form(description="camera.json text: width, height, fx, fy, cx, cy, depth_scale")
+        ],
+        request: Annotated[
+            str,
+            Form(
+                description="JSON: child, parent, child_id, parent_id, demonstration, refine, seed"
+            ),
+        ],
+    ) -> Response:
+        """Where the child goes on the parent in one RGB-D frame, with the gripper's pick,
+        place and pre-place poses (interaction warping of a placement demonstration)."""
+        if not state.ready or state.pipeline is None or state.pool is None:
+            return _loading()
+        try:
+            req = PlaceRequest.model_validate_json(request)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            where = ".".join(str(x) for x in err.get("loc", ()))
+            return _error(
+                422, f"request{'.' + where if where else ''}: {err.get('msg')}", "request"
+            )
+        try:
+            frame = await _decode_frame(
+                await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
+            )
+        except FrameError as exc:
+            return _error(422, str(exc), exc.field.split(".")[0])
+        outcome = await _in_pool(state.pipeline.place, frame, req)
+        if isinstance(outcome, Response):
+            return outcome
+        return Response(outcome.model_dump_json(), media_type="application/json")
 
     @app.get("/viewer", tags=["viewer"], response_class=HTMLResponse)
     def viewer_form() -> HTMLResponse:

@@ -1,0 +1,227 @@
+"""Placement on a frame: find the child and the parent, fit both as the demonstration's
+categories, carry the demonstration over (models/placing), and pick a grasp on the child that
+leaves the placement free (the gripper at the place pose must not run into the parent).
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..frames import RGBDFrame
+from ..models.grasping.collision import colliding_counts
+from ..models.placing.demonstration import PlaceDemonstration
+from ..models.placing.predict import predict_placement
+from ..results import Grasp, PlaceRequest, PlaceResult, Pose
+from .shape import ShapedObject, shaped_result
+
+if TYPE_CHECKING:
+    from .predict import Pipeline
+
+RESIDUAL_SCALE_M = 0.01  # the score halves about every 7 mm of transfer residual
+
+
+class PlacementError(ValueError):
+    """A placement request that cannot be served; ``field`` names the request field at fault."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+def bundled_placements() -> list[PlaceDemonstration]:
+    from ..models.zoo.place_demos import load_bundled_placements
+
+    return load_bundled_placements()
+
+
+def choose_demonstration(
+    demos: list[PlaceDemonstration], child: str, parent: str, name: str | None
+) -> PlaceDemonstration:
+    """The demonstration named ``name``, else the first for this child and parent."""
+    if name is not None:
+        named = [d for d in demos if d.name == name]
+        if not named:
+            raise PlacementError(
+                "demonstration",
+                f"no placement demonstration {name!r}; known: {sorted(d.name for d in demos)}",
+            )
+        demo = named[0]
+        if (demo.child, demo.parent) != (child, parent):
+            raise PlacementError(
+                "demonstration",
+                f"{name!r} places a {demo.child} on a {demo.parent}, not a {child} on a {parent}",
+            )
+        return demo
+    for d in demos:
+        if (d.child, d.parent) == (child, parent):
+            return d
+    pairs = sorted({f"{d.child} on {d.parent}" for d in demos})
+    raise PlacementError(
+        "parent",
+        f"no placement demonstration puts a {child} on a {parent}; known: {', '.join(pairs)}",
+    )
+
+
+def _pick(
+    shaped: list[ShapedObject], category: str, index: int | None, field: str, taken: int | None
+) -> int:
+    """The index of the object to use: the one asked for by id, else the best-scored one
+    named ``category``."""
+    if index is not None:
+        if index >= len(shaped):
+            raise PlacementError(
+                f"{field}_id", f"object {index} is not in the frame (it has {len(shaped)} objects)"
+            )
+        if index == taken:
+            raise PlacementError(
+                f"{field}_id", f"object {index} is already the other object of the placement"
+            )
+        return index
+    named = [i for i, s in enumerate(shaped) if s.label == category and i != taken]
+    if not named:
+        seen = ", ".join(sorted({s.label for s in shaped})) or "nothing"
+        raise PlacementError(
+            field, f"no {category} in the frame (seen: {seen}); name one by {field}_id"
+        )
+    return max(named, key=lambda i: shaped[i].cloud.score)
+
+
+def place(
+    pipeline: Pipeline, frame: RGBDFrame, request: PlaceRequest, demos: list[PlaceDemonstration]
+) -> PlaceResult:
+    """Serve one placement request on one frame."""
+    t0 = time.perf_counter()
+    shapes = pipeline.shapes
+    child_cat, parent_cat = shapes.category_for(request.child), shapes.category_for(request.parent)
+    if child_cat is None:
+        raise PlacementError(
+            "child", f"no category {request.child!r}; known: {sorted(shapes.fitters)}"
+        )
+    if parent_cat is None:
+        raise PlacementError(
+            "parent", f"no category {request.parent!r}; known: {sorted(shapes.fitters)}"
+        )
+    demo = choose_demonstration(demos, child_cat, parent_cat, request.demonstration)
+    seen = pipeline.perception(frame, None, None)
+    timings = {"perception_ms": (time.perf_counter() - t0) * 1000}
+    t1 = time.perf_counter()
+    up = seen.plane.normal if seen.plane is not None else None
+    offset = seen.plane.offset if seen.plane is not None else None
+    # only the two categories are named: what else is in the frame is no concern of the
+    # placement, and naming it among every category was most of the time (measured 2.5-4.6 s
+    # of 3.2-5.8 s on synthetic frames)
+    shaped = shapes.shape_many(seen.objects, up, offset, [child_cat, parent_cat], seed=request.seed)
+    ci = _pick(shaped, child_cat, request.child_id, "child", None)
+    pi = _pick(shaped, parent_cat, request.parent_id, "parent", ci)
+    # an object picked by id is fitted as the demonstration's category, whatever it was named
+    for i, cat in ((ci, child_cat), (pi, parent_cat)):
+        if shaped[i].label != cat or shaped[i].fit is None:
+            shaped[i] = shapes.shape_many(
+                [replace(seen.objects[i], label=cat)], up, offset, seed=request.seed
+            )[0]
+    child, parent = shaped[ci], shaped[pi]
+    assert child.fit is not None and parent.fit is not None
+    timings["shape_ms"] = (time.perf_counter() - t1) * 1000
+    placement = predict_placement(
+        demo, child.fit, parent.fit, refine=request.refine,
+        child_observed=child.cloud.points, parent_observed=parent.cloud.points,
+    )  # fmt: skip
+    timings["placement_ms"] = (placement.seconds + placement.refine_seconds) * 1000
+    t2 = time.perf_counter()
+    child_res, parent_res = shaped_result(child, ci), shaped_result(parent, pi)
+    grasp, place_pose, pre_pose, reason = _placing_grasp(
+        pipeline,
+        frame,
+        child,
+        parent,
+        placement.motion,
+        placement.pre_place @ np.linalg.inv(child.fit.pose),
+        up,
+        offset,
+    )
+    timings["grasp_ms"] = (time.perf_counter() - t2) * 1000
+    score = min(child_res.score, parent_res.score) * float(
+        np.exp(-placement.residual_m / RESIDUAL_SCALE_M)
+    )
+    result = PlaceResult(
+        frame_id=frame.frame_id or uuid.uuid4().hex[:12],
+        child=child_res,
+        parent=parent_res,
+        demonstration=demo.name,
+        target_pose=Pose.from_matrix(placement.pose),
+        relative_pose=Pose.from_matrix(np.linalg.inv(parent.fit.pose) @ placement.pose),
+        motion=Pose.from_matrix(placement.motion),
+        grasp=grasp,
+        place_pose=None if place_pose is None else Pose.from_matrix(place_pose),
+        pre_place_pose=None if pre_pose is None else Pose.from_matrix(pre_pose),
+        no_grasp_reason=reason,
+        score=round(score, 4),
+        residual_m=placement.residual_m,
+        refined_m=placement.refined_m,
+        penetration_m=placement.penetration_m,
+    )
+    if frame.camera.extrinsics is not None:
+        ext = frame.camera.extrinsics
+        for obj in (result.child, result.parent):
+            obj.set_world(ext)
+        result.target_pose_world = Pose.from_matrix(ext @ placement.pose)
+        if place_pose is not None and pre_pose is not None:
+            result.place_pose_world = Pose.from_matrix(ext @ place_pose)
+            result.pre_place_pose_world = Pose.from_matrix(ext @ pre_pose)
+    timings["total_ms"] = (time.perf_counter() - t0) * 1000
+    result.timings_ms = timings
+    return result
+
+
+def _placing_grasp(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    child: ShapedObject,
+    parent: ShapedObject,
+    motion: np.ndarray,
+    pre_motion: np.ndarray,
+    up: np.ndarray | None,
+    offset: float | None,
+) -> tuple[Grasp | None, np.ndarray | None, np.ndarray | None, str | None]:
+    """The best pick grasp whose gripper, carried with the child to the place and pre-place
+    poses, stays clear of the parent (as fitted and as seen): a mug hung by its handle is not
+    held by its handle."""
+    from .predict import _near
+
+    scene = pipeline._scene_points(frame, up, offset)
+    others = scene[~_near(scene, child.cloud.points)]
+    view = child.cloud.points.mean(0) / np.linalg.norm(child.cloud.points.mean(0))
+    cands = pipeline.grasps.grasps(child, others, up, offset, view)
+    if not cands:
+        return (
+            None,
+            None,
+            None,
+            pipeline.grasps.no_grasp_reason(child, up, view) or "no grasp on the child",
+        )
+    assert parent.fit is not None
+    parent_points = np.vstack(
+        [parent.fit.completed[:: max(1, len(parent.fit.completed) // 4000)], parent.cloud.points]
+    )
+    poses = np.stack([c.pose for c in cands])  # (C, 4, 4)
+    widths = np.array([c.width_m for c in cands])
+    at_place = colliding_counts(motion @ poses, widths, pipeline.grasps.gripper, parent_points)
+    at_pre = colliding_counts(pre_motion @ poses, widths, pipeline.grasps.gripper, parent_points)
+    for c, n_place, n_pre in zip(cands, at_place, at_pre, strict=True):
+        if n_place == 0 and n_pre == 0:
+            grasp = Grasp(
+                pose=Pose.from_matrix(c.pose), width_m=c.width_m, score=c.score, source=c.source,
+                score_parts={k: round(v, 4) for k, v in c.parts.items()},
+            )  # fmt: skip
+            return grasp, motion @ c.pose, pre_motion @ c.pose, None
+    return (
+        None,
+        None,
+        None,
+        f"each of the {len(cands)} grasps on the {child.label} runs into the {parent.label} at the placement",
+    )
