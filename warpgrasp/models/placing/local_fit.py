@@ -18,6 +18,7 @@ from ..grasping.kabsch import kabsch
 REGION_M = 0.02  # fitted points this close to a contact point make up the region
 MATCH_M = 0.01  # observed points farther than this from the region are not its match
 MIN_MATCHES = 30
+REGION_POINTS = 400
 
 
 def align_region(
@@ -26,8 +27,13 @@ def align_region(
     """The rigid transform (4, 4) that moves the fitted region around ``completed[indices]``
     onto ``observed`` (M, 3); the identity where too little of it is in view."""
     contact = completed[np.unique(indices)]
-    d, _ = cKDTree(contact).query(completed, distance_upper_bound=REGION_M)
-    region = completed[np.isfinite(d)]  # (R, 3)
+    # a rigid fit needs few points, and ICP's time is their count: every 4th point is enough
+    # to find the region, and at most REGION_POINTS of it are moved
+    candidates = completed[::4]
+    d, _ = cKDTree(contact).query(candidates, distance_upper_bound=REGION_M)
+    region = candidates[np.isfinite(d)]  # (R, 3)
+    if len(region) > REGION_POINTS:
+        region = region[np.linspace(0, len(region) - 1, REGION_POINTS).astype(int)]
     # only what could have been seen: observed points near the region
     tree = cKDTree(observed)
     total = np.eye(4)
