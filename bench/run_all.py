@@ -18,6 +18,7 @@ ORDER = [
     "grasp_transfer.py",
     "grasp_success.py",
     "grasp_success.py --meshes household",
+    "placement.py",
     "service.py",
     "ray_scaling.py",
     "mutation.py",  # last: it reruns the fast tier's tests of each mutant (about 6 min)
