@@ -66,6 +66,13 @@ def demo_poses(category: str, points: np.ndarray) -> dict[str, np.ndarray]:
         poses["wall"] = grasp_frame(
             down, np.array([0.0, 1.0, 0.0]), np.array([0.0, wall_y - 0.004, top - 0.012])
         )
+    if category == "mug_tree":
+        # round the post from the side, low (a third up: above the base, below the branches)
+        poses["post"] = grasp_frame(
+            np.array([1.0, 0.0, 0.0]),
+            np.array([0.0, 1.0, 0.0]),
+            np.array([0.0, 0.0, bottom + 0.3 * height]),
+        )
     if category == "box":
         short = int(np.argmin((hi - lo)[:2]))
         closing = np.eye(3)[short]
