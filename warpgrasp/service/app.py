@@ -128,6 +128,14 @@ class ServiceState:
         log.info(json.dumps({"event": "warm-up", "seconds": round(time.perf_counter() - t0, 2)}))
 
 
+# The frame's three form fields, as /predict and /v1/place take them
+ColorUpload = Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")]
+DepthUpload = Annotated[UploadFile, File(description="16-bit PNG aligned to color, 0 = no reading")]
+CameraText = Annotated[
+    str, Form(description="camera.json text: width, height, fx, fy, cx, cy, depth_scale")
+]
+
+
 async def _decode_frame(color: bytes, depth: bytes, camera: CameraIntrinsics) -> RGBDFrame:
     """The uploaded images as a frame, decoded off the event loop: a 640x480 pair takes 15-20
     ms and an image at the pixel limit far longer, time in which /healthz and every other
@@ -316,13 +324,9 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         },
     )
     async def predict(
-        color: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")],
-        depth: Annotated[
-            UploadFile, File(description="16-bit PNG aligned to color, 0 = no reading")
-        ],
-        camera: Annotated[
-            str, Form(description="camera.json text: width, height, fx, fy, cx, cy, depth_scale")
-        ],
+        color: ColorUpload,
+        depth: DepthUpload,
+        camera: CameraText,
         options: Annotated[
             str | None,
             Form(
@@ -423,13 +427,9 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         },
     )
     async def place(
-        color: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit RGB")],
-        depth: Annotated[
-            UploadFile, File(description="16-bit PNG aligned to color, 0 = no reading")
-        ],
-        camera: Annotated[
-            str, Form(description="camera.json text: width, height, fx, fy, cx, cy, depth_scale")
-        ],
+        color: ColorUpload,
+        depth: DepthUpload,
+        camera: CameraText,
         request: Annotated[
             str,
             Form(

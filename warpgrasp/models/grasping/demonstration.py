@@ -9,14 +9,13 @@ transform that carries the gripper-frame points onto them (Kabsch) is the transf
 
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..arrays_file import read_arrays, write_arrays
 from .gripper import Gripper
 from .kabsch import kabsch
 
@@ -41,7 +40,6 @@ class Demonstration:
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
         meta = {
             **self.metadata,
             "name": self.name,
@@ -50,49 +48,26 @@ class Demonstration:
             "width_m": float(self.width_m),
             "format_version": DEMO_FORMAT_VERSION,
         }
-        tmp = path.with_name(path.name + ".partial")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                grasp_in_object=self.grasp_in_object,
-                points_gripper=self.points_gripper,
-                canonical_indices=self.canonical_indices.astype(np.int64),
-                latent=self.latent,
-                scale=self.scale,
-                metadata=np.array(json.dumps(meta, sort_keys=True)),
-            )
-        tmp.replace(path)
-        return path
+        arrays = {
+            "grasp_in_object": self.grasp_in_object,
+            "points_gripper": self.points_gripper,
+            "canonical_indices": self.canonical_indices.astype(np.int64),
+            "latent": self.latent,
+            "scale": self.scale,
+        }
+        return write_arrays(path, arrays, meta)
 
     @classmethod
     def load(cls, path: str | Path) -> Demonstration:
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except FileNotFoundError:
-            raise DemonstrationError(f"demonstration file not found: {path}") from None
-        except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-            raise DemonstrationError(f"{path}: not a readable demonstration ({exc})") from None
-        need = (
-            "grasp_in_object",
-            "points_gripper",
-            "canonical_indices",
-            "latent",
-            "scale",
-            "metadata",
+        arrays, meta = read_arrays(
+            path,
+            "demonstration",
+            ("grasp_in_object", "points_gripper", "canonical_indices", "latent", "scale"),
+            ("name", "category", "gripper", "width_m"),
+            DEMO_FORMAT_VERSION,
+            DemonstrationError,
         )
-        missing = [k for k in need if k not in arrays]
-        if missing:
-            raise DemonstrationError(f"{path}: missing {missing}")
-        try:
-            meta = json.loads(str(arrays["metadata"]))
-        except json.JSONDecodeError as exc:
-            raise DemonstrationError(f"{path}: metadata is not JSON ({exc})") from None
-        if int(meta.get("format_version", 0)) != DEMO_FORMAT_VERSION:
-            raise DemonstrationError(
-                f"{path}: format_version {meta.get('format_version')} is not {DEMO_FORMAT_VERSION}"
-            )
         pts, idx = arrays["points_gripper"], arrays["canonical_indices"]
         if arrays["grasp_in_object"].shape != (4, 4):
             raise DemonstrationError(f"{path}: grasp_in_object must be 4x4")
@@ -102,9 +77,6 @@ class Demonstration:
             raise DemonstrationError(
                 f"{path}: canonical_indices must be {len(pts)} non-negative integers"
             )
-        for k in ("name", "category", "gripper", "width_m"):
-            if k not in meta:
-                raise DemonstrationError(f"{path}: metadata lacks {k}")
         extra = {
             k: v
             for k, v in meta.items()

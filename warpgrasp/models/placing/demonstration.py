@@ -15,8 +15,6 @@ file is plain arrays and JSON (no pickle) and the prediction carries its own res
 
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +22,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..arrays_file import read_arrays, write_arrays
 from ..grasping.kabsch import kabsch
 
 PLACE_FORMAT_VERSION = 1
@@ -57,7 +56,6 @@ class PlaceDemonstration:
         return len(self.parent_indices)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
         meta = {
             **self.metadata,
             "name": self.name,
@@ -65,58 +63,36 @@ class PlaceDemonstration:
             "parent": self.parent,
             "format_version": PLACE_FORMAT_VERSION,
         }
-        tmp = path.with_name(path.name + ".partial")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                child_neighbours=self.child_neighbours.astype(np.int64),
-                child_offsets=self.child_offsets.astype(np.float64),
-                parent_indices=self.parent_indices.astype(np.int64),
-                child_in_parent=self.child_in_parent.astype(np.float64),
-                pre_place_m=self.pre_place_m.astype(np.float64),
-                child_latent=self.child_latent.astype(np.float64),
-                child_scale=self.child_scale.astype(np.float64),
-                parent_latent=self.parent_latent.astype(np.float64),
-                parent_scale=self.parent_scale.astype(np.float64),
-                metadata=np.array(json.dumps(meta, sort_keys=True)),
-            )
-        tmp.replace(path)  # never a half-written file under the real name
-        return path
+        arrays = {
+            "child_neighbours": self.child_neighbours.astype(np.int64),
+            "child_offsets": self.child_offsets.astype(np.float64),
+            "parent_indices": self.parent_indices.astype(np.int64),
+            "child_in_parent": self.child_in_parent.astype(np.float64),
+            "pre_place_m": self.pre_place_m.astype(np.float64),
+            "child_latent": self.child_latent.astype(np.float64),
+            "child_scale": self.child_scale.astype(np.float64),
+            "parent_latent": self.parent_latent.astype(np.float64),
+            "parent_scale": self.parent_scale.astype(np.float64),
+        }
+        return write_arrays(path, arrays, meta)
 
     @classmethod
     def load(cls, path: str | Path) -> PlaceDemonstration:
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except FileNotFoundError:
-            raise PlaceDemonstrationError(f"placement demonstration not found: {path}") from None
-        except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-            raise PlaceDemonstrationError(
-                f"{path}: not a readable placement demonstration ({exc})"
-            ) from None
-        need = (
-            "child_neighbours",
-            "child_offsets",
-            "parent_indices",
-            "child_in_parent",
-            "pre_place_m",
-            "metadata",
+        arrays, meta = read_arrays(
+            path,
+            "placement demonstration",
+            (
+                "child_neighbours",
+                "child_offsets",
+                "parent_indices",
+                "child_in_parent",
+                "pre_place_m",
+            ),
+            ("name", "child", "parent"),
+            PLACE_FORMAT_VERSION,
+            PlaceDemonstrationError,
         )
-        missing = [k for k in need if k not in arrays]
-        if missing:
-            raise PlaceDemonstrationError(f"{path}: missing {missing}")
-        try:
-            meta = json.loads(str(arrays["metadata"]))
-        except json.JSONDecodeError as exc:
-            raise PlaceDemonstrationError(f"{path}: metadata is not JSON ({exc})") from None
-        if int(meta.get("format_version", 0)) != PLACE_FORMAT_VERSION:
-            raise PlaceDemonstrationError(
-                f"{path}: format_version {meta.get('format_version')} is not {PLACE_FORMAT_VERSION}"
-            )
-        for k in ("name", "child", "parent"):
-            if k not in meta:
-                raise PlaceDemonstrationError(f"{path}: metadata lacks {k}")
         nb, off, idx = arrays["child_neighbours"], arrays["child_offsets"], arrays["parent_indices"]
         p = len(idx)
         if p < 3 or idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer) or (idx < 0).any():
