@@ -1,0 +1,38 @@
+"""The placement trial's verdicts in pybullet: a bottle stood in a box is placed, one let go
+beside it touches nothing, one laid down in it is tilted."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet", reason="pybullet is the sim extra: pip install 'warpgrasp[sim]'")
+
+from warpgrasp.models.shape import procedural
+from warpgrasp.models.shape.rotations import axis_angle
+from warpgrasp.placement_simulation import PlacementSimulator, PlaceTrialConfig
+
+pytestmark = pytest.mark.slow
+
+
+def _pose(rotation: np.ndarray, position) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, position
+    return pose
+
+
+def test_bottle_in_a_box_verdicts() -> None:
+    bottle = procedural.generate("bottle", procedural.HELD_OUT_SEED_START)
+    box = procedural.generate("open_box", procedural.HELD_OUT_SEED_START)
+    sim = PlacementSimulator(bottle, box, PlaceTrialConfig(max_tilt_deg=15.0))
+    box_pose = _pose(np.eye(3), [0.0, 0.0, -box.bounds[0, 2]])
+    floor = box.vertices[np.linalg.norm(box.vertices[:, :2], axis=1) < 0.03][:, 2].max()
+    standing_z = box_pose[2, 3] + floor - bottle.bounds[0, 2] + 0.002
+    placed = sim.trial(box_pose, _pose(np.eye(3), [0.0, 0.0, standing_z]))
+    assert placed.success and placed.reason == "placed", placed
+    beside = sim.trial(box_pose, _pose(np.eye(3), [0.5, 0.0, -bottle.bounds[0, 2] + 0.002]))
+    assert not beside.success and beside.reason == "not touching", beside
+    lying = axis_angle([1.0, 0.0, 0.0], np.pi / 2)
+    radius = float(bottle.extents[0]) / 2
+    laid = sim.trial(box_pose, _pose(lying, [0.0, 0.0, box_pose[2, 3] + floor + radius + 0.003]))
+    assert not laid.success and laid.reason == "tilted", laid
