@@ -10,6 +10,7 @@ placement models' walls are 2-8 mm.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,9 +46,6 @@ class Surface:
             return self
         pick = np.linspace(0, len(self.points) - 1, count).astype(int)
         return Surface(self.points[pick], self.normals[pick])
-
-    def moved(self, offset: np.ndarray) -> Surface:
-        return Surface(self.points + offset, self.normals)
 
 
 def _depths(points: np.ndarray, surface: Surface, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
@@ -131,11 +129,7 @@ class Contact:
         clear = lambda d: self.penetration_m(offset + direction * d) <= TOLERANCE_M  # noqa: E731
         if not clear(longest):
             return longest
-        lo, hi = 0.0, longest
-        while hi - lo > 0.00025:
-            mid = (lo + hi) / 2
-            lo, hi = (lo, mid) if clear(mid) else (mid, hi)
-        return hi
+        return _bisect(clear, 0.0, longest)[1]
 
     def travel_until_contact(
         self, direction: np.ndarray, travel_m: float = 0.3, step_m: float = 0.004
@@ -149,8 +143,12 @@ class Contact:
             free += step_m
         if free + step_m > travel_m:
             return travel_m
-        hit = free + step_m
-        while hit - free > 0.00025:
-            mid = (free + hit) / 2
-            free, hit = (free, mid) if blocked(mid) else (mid, hit)
-        return free
+        return _bisect(blocked, free, free + step_m)[0]
+
+
+def _bisect(flips: Callable[[float], bool], lo: float, hi: float) -> tuple[float, float]:
+    """Narrow [lo, hi], where ``flips`` is false at lo and true at hi, to 0.25 mm."""
+    while hi - lo > 0.00025:
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if flips(mid) else (mid, hi)
+    return lo, hi
