@@ -175,8 +175,12 @@ def test_a_handle_joins_its_body_though_the_table_shows_through_its_loop() -> No
     assert (labels[13:22, 42:48] == 2).all()  # the loop now belongs to the handle's mask
     config = MergeConfig(min_object_px=20)
     assert merge_parts(labels, color, height, over, planar, config, core=own).max() == 1
-    # judged on every pixel, the table's grey in the loop makes the handle another colour
-    assert merge_parts(labels, color, height, over, planar, config).max() == 2
+    # judged on every pixel, the table's grey in the loop makes the handle another
+    # chromaticity; its hue stays red, and a part that carries its body's surface on (here
+    # flat) joins by hue
+    assert merge_parts(labels, color, height, over, planar, config).max() == 1
+    no_hue = MergeConfig(min_object_px=20, cap_hue_deg=0.0)
+    assert merge_parts(labels, color, height, over, planar, no_hue).max() == 2
 
 
 def test_adjacency_counts_the_shared_border() -> None:
@@ -323,10 +327,10 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         missed += s.missed
         if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
             assert s.spurious == 0, s.spurious
-        if name in ("tabletop_04", "tabletop_06"):  # no table patch or chair edge: at most
-            assert s.spurious <= 1, (name, s.spurious)  # a brick's end, a marker in a mug
-        if name == "bin_sequence/000":  # the shadow line where the bin's floor meets its wall
-            assert s.spurious <= 2, s.spurious  # is no object (measured 2: a toy's parts)
+        # no table patch, chair edge or shadow line where a bin's floor meets its wall: at
+        # most one piece of an object a frame (measured: a brick's face, a marker in a mug, a
+        # toy's legs; a toy's red tip joins it by its hue)
+        assert s.spurious <= 1, (name, s.spurious)
         for j, o in enumerate(objs):  # stacked: the soup can on the spam tin, the eraser on
             if o["what"] in STACKED:  # its container, each alone in its mask
                 assert j in s.alone_ids, (name, o["what"])
@@ -335,7 +339,7 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 39, alone  # measured 41 of 43 (36 before the stacking split; tabletop: 22)
-    assert spurious <= 7, spurious  # measured 5 over the six frames
+    assert spurious <= 6, spurious  # measured 4 over the six frames (5 before the hue test)
     assert missed == 0, missed  # the marker lying by tabletop_06's coffee bag was, at 2.4 mm
 
 
@@ -477,3 +481,30 @@ def test_footprint_and_table_grid_membership_match_their_geometry() -> None:
     gap = np.maximum(np.maximum(0.02 - probe, probe - 0.08), 0.0)  # (P, 2) outside the cells
     assert near[inner].all() and near[(gap.max(1) > 0) & (gap.sum(1) <= 0.01)].all()
     assert not near[gap.max(1) > 0.03].any()
+
+
+def _tip_on_a_lying_toy(tip_rgb, config: MergeConfig = MergeConfig()):
+    """A toy lying on the table (a half cylinder of 2 cm radius, 1 mm pixels) whose last
+    1 cm is ``tip_rgb``, the rest a washed-out orange; merged as the clutter segmenter does."""
+    labels = np.zeros((60, 60), np.int32)
+    labels[10:50, 5:45], labels[10:50, 45:55] = 1, 2
+    ys, xs = np.mgrid[0:60, 0:60]
+    across = (ys - 29.5) / 1000.0
+    height = np.where(labels > 0, np.sqrt(np.clip(0.02**2 - across**2, 0, None)), np.nan)
+    color = np.zeros((60, 60, 3), np.uint8)
+    color[labels == 1] = (200, 150, 120)
+    color[labels == 2] = tip_rgb
+    planar = np.stack([xs, ys], -1) / 1000.0
+    return merge_parts(labels, color, height, labels > 0, planar, config, 150)
+
+
+def test_a_convex_tip_of_its_bodys_hue_joins_it_and_one_of_another_hue_does_not() -> None:
+    """A saturated orange tip carrying the body's surface on (chromaticity 0.18 from the
+    washed-out body, hue 1.6 deg) is the toy's; a blue one on the same surface is another
+    object, and so is the orange tip when the hue test is off."""
+    from dataclasses import replace
+
+    assert _tip_on_a_lying_toy((240, 120, 40)).max() == 1
+    assert _tip_on_a_lying_toy((60, 90, 200)).max() == 2
+    no_hue = replace(MergeConfig(), cap_hue_deg=0.0)
+    assert _tip_on_a_lying_toy((240, 120, 40), no_hue).max() == 2

@@ -54,6 +54,10 @@ class MergeConfig:
     cap_fraction: float = 0.5  # and at most this share of its whole
     cap_concavity_m: float = 0.004
     cap_colour_distance: float = 0.1  # and not far in colour (a marker lying by a box is)
+    # or of one hue: a toy's red tip on its orange body differs in saturation, not hue
+    # (chromaticity 0.19 apart, hue 0.6 deg in bin_sequence/000)
+    cap_hue_deg: float = 10.0  # hues less than this apart (0: no hue test)
+    min_saturation: float = 0.15  # a hue is only read off regions this colourful (0..1)
     base_height_m: float = 0.02  # a region with pixels this low over the table stands there
     min_base_px: int = 10
 
@@ -81,6 +85,18 @@ def chromaticity(color: np.ndarray, mask: np.ndarray) -> np.ndarray:
     ratios are noise) weigh little."""
     total = color[mask].astype(np.float64).sum(0)
     return total[:2] / max(float(total.sum()), 1.0)
+
+
+def hue(color: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """Hue (degrees) and saturation (0..1) of the masked pixels' mean colour on the opponent
+    axes (red against green and blue, green against blue): a washed-out face and a deeply
+    shaded one of one object differ in saturation and chromaticity, and keep its hue."""
+    c = color[mask].astype(np.float64) / 255.0
+    if len(c) == 0:
+        return 0.0, 0.0
+    r, g, b = c.mean(axis=0)
+    a, bb = r - 0.5 * (g + b), np.sqrt(3.0) / 2.0 * (g - b)
+    return float(np.degrees(np.arctan2(bb, a))), float(np.hypot(a, bb))
 
 
 def outline_length(mask: np.ndarray) -> int:
@@ -236,6 +252,23 @@ def convex_gain_m(
     )
 
 
+def _same_hue(
+    labels: np.ndarray,
+    color: np.ndarray,
+    core: np.ndarray,
+    boxes: list,
+    part: int,
+    whole: int,
+    config: MergeConfig,
+) -> bool:
+    """:func:`same_hue` of two regions' core pixels, each read in its own box."""
+    masks = [(labels[boxes[k - 1]] == k) & core[boxes[k - 1]] for k in (part, whole)]
+    colours = [color[boxes[k - 1]] for k in (part, whole)]
+    (ha, sa), (hb, sb) = hue(colours[0], masks[0]), hue(colours[1], masks[1])
+    gap = abs((ha - hb + 180.0) % 360.0 - 180.0)
+    return bool(min(sa, sb) >= config.min_saturation and gap < config.cap_hue_deg)
+
+
 def merge_parts(
     labels: np.ndarray,
     color: np.ndarray,
@@ -302,8 +335,11 @@ def merge_parts(
                 or (
                     areas[part] <= config.cap_fraction * areas[whole]
                     and areas[part] <= config.cap_max_px * px2
-                    and np.linalg.norm(chroma[part] - chroma[whole]) <= config.cap_colour_distance
                     and convex_gain_m(xy, hs, part, whole) <= config.cap_concavity_m
+                    and (
+                        np.linalg.norm(chroma[part] - chroma[whole]) <= config.cap_colour_distance
+                        or _same_hue(labels, color, core, boxes, part, whole, config)
+                    )
                 )
             ):
                 prio = 1.0 + border / 1e6
