@@ -38,6 +38,7 @@ class StubPipeline:
         self.entered = threading.Event()
         self.fail: Exception | None = None
         self.user_demos: list[Any] = []
+        self.user_placements: list[Any] = []
         self.place_requests: list[PlaceRequest] = []
 
     def predict(self, frame: RGBDFrame, options: PredictOptions | None = None) -> PredictResult:
@@ -51,6 +52,15 @@ class StubPipeline:
 
     def set_user_demonstrations(self, demos: list[Any]) -> None:
         self.user_demos = list(demos)
+
+    def set_user_placements(self, demos: list[Any]) -> None:
+        self.user_placements = list(demos)
+
+    def all_placements(self) -> list[Any]:
+        """The real bundled placement demonstrations, then the user's."""
+        from warpgrasp.pipelines.placement import bundled_placements
+
+        return bundled_placements() + self.user_placements
 
     def place(self, frame: RGBDFrame, request: PlaceRequest) -> Any:
         """No objects in a stub frame: the child is never there (as the real stage says it)."""

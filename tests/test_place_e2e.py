@@ -6,6 +6,7 @@ its field."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -95,3 +96,104 @@ def test_place_from_the_command_line(tmp_path, bowl_and_mug):
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert bad.returncode == 2 and "--parent: no mug_tree in the frame" in bad.stderr, bad.stderr
+
+
+def _rim(mesh) -> tuple[np.ndarray, float]:
+    """The centre (x, y) of a mug's rim and its height, world frame."""
+    v = mesh.vertices
+    top = float(v[:, 2].max())
+    return v[v[:, 2] > top - 0.003, :2].mean(0), top
+
+
+def _bowl_onto_mug(scene) -> np.ndarray:
+    """The demonstrated motion (world frame): the scene's bowl lifted and set centred on the
+    mug's rim, 2 mm above it."""
+    bowl = next(o for o in scene.objects if o.category == "bowl").mesh
+    mug = next(o for o in scene.objects if o.category == "mug").mesh
+    centre, top = _rim(mug)
+    motion = np.eye(4)
+    motion[:3, 3] = [*(centre - bowl.bounds.mean(0)[:2]), top - bowl.bounds[0, 2] + 0.002]
+    return motion
+
+
+def _check_centred_on_the_rim(scene, result) -> None:
+    mug = next(o for o in scene.objects if o.category == "mug").mesh
+    centre, top = _rim(mug)
+    bowl = result.child.mesh_trimesh()
+    bowl.apply_transform(scene.camera_pose @ result.motion.as_array())
+    # measured on seeds 0, 1, 3, 4, 5: 3.6-13.7 mm off the rim's centre, its bottom -0.9 to
+    # 2.5 mm from the rim's top
+    assert np.linalg.norm(bowl.bounds.mean(0)[:2] - centre) < 0.03
+    assert -0.005 < bowl.bounds[0, 2] - top < 0.006
+
+
+def test_a_placement_demonstrated_on_one_frame_transfers_to_other_instances(tmp_path):
+    """Recorded through the server from a rendered bowl and mug with the bowl's motion onto
+    the mug (world frame), listed, used by name on new instances, refused twice, removed."""
+    demo_scene = tabletop_scene(["bowl", "mug"], seed=2)
+    with live_server() as url, Client(url, timeout=120) as client:
+        recorded = client.add_place_demonstration(
+            demo_scene.frame, child="bowl", parent="mug", name="mine",
+            motion=_bowl_onto_mug(demo_scene), frame_of_pose="world",
+        )  # fmt: skip
+        assert (recorded["child"], recorded["parent"], recorded["source"]) == (
+            "bowl",
+            "mug",
+            "user",
+        )
+        assert recorded["self_error_mm"] < 10  # measured 2.2 mm
+        names = {d["name"]: d["source"] for d in client.place_demonstrations()}
+        assert names["mine"] == "user" and names["bowl_on_mug"] == "bundled"
+        scene = tabletop_scene(["bowl", "mug"], seed=3)
+        result = client.place(scene.frame, child="bowl", parent="mug", demonstration="mine")
+        assert result.demonstration == "mine"
+        _check_centred_on_the_rim(scene, result)
+        with pytest.raises(WarpgraspError) as err:
+            client.add_place_demonstration(
+                demo_scene.frame, child="bowl", parent="mug", name="mine"
+            )
+        assert err.value.status == 409
+        with pytest.raises(WarpgraspError) as err:  # a frame without the parent
+            client.add_place_demonstration(
+                tabletop_scene(["bowl"], seed=2).frame, child="bowl", parent="mug", name="none"
+            )
+        assert err.value.status == 422 and err.value.field == "parent", err.value
+        client.delete_place_demonstration("mine")
+        assert "mine" not in {d["name"] for d in client.place_demonstrations()}
+        with pytest.raises(WarpgraspError) as err:
+            client.place(scene.frame, child="bowl", parent="mug", demonstration="mine")
+        assert err.value.status == 422 and err.value.field == "demonstration"
+
+
+def test_a_placement_demonstration_from_the_command_line(tmp_path):
+    demo_scene = tabletop_scene(["bowl", "mug"], seed=2)
+    scene = tabletop_scene(["bowl", "mug"], seed=4)
+    demo_dir, frame_dir = demo_scene.frame.save(tmp_path / "demo"), scene.frame.save(tmp_path / "f")
+    (tmp_path / "motion.json").write_text(json.dumps(_bowl_onto_mug(demo_scene).tolist()))
+    env = {**os.environ, "WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path / "demos")}
+
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=300, env=env)
+
+    run = cli("place-demo", "add", str(demo_dir), "--child", "bowl", "--parent", "mug",
+              "--name", "cli_bowl", "--motion", str(tmp_path / "motion.json"), "--world")  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert "bowl on mug, 100 points" in run.stdout
+    assert (tmp_path / "demos" / "placements" / "cli_bowl.npz").exists()
+    listed = cli("place-demo", "list")
+    assert "cli_bowl" in listed.stdout and "bowl_on_mug" in listed.stdout, listed.stdout
+    out = tmp_path / "place.json"
+    run = cli("place", str(frame_dir), "--child", "bowl", "--parent", "mug",
+              "--demonstration", "cli_bowl", "--json", str(out))  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    from warpgrasp.results import PlaceResult
+
+    result = PlaceResult.model_validate(json.loads(out.read_text()))
+    assert result.demonstration == "cli_bowl"
+    _check_centred_on_the_rim(scene, result)
+    bad = cli("place-demo", "add", str(demo_dir), "--child", "bowl", "--parent", "mug",
+              "--name", "x", "--child-pixel", "1,2,3")  # fmt: skip
+    assert bad.returncode == 2 and "--child-pixel takes 2" in bad.stderr, bad.stderr
+    assert cli("place-demo", "rm", "bowl_on_mug").returncode == 2  # bundled
+    assert cli("place-demo", "rm", "cli_bowl").returncode == 0
+    assert not (tmp_path / "demos" / "placements" / "cli_bowl.npz").exists()

@@ -144,3 +144,67 @@ def test_bundled_demonstrations_fit_their_models(task):
     assert demo.child_neighbours.max() < load_model(child).num_points
     assert demo.parent_indices.max() < load_model(parent).num_points
     assert 20 <= demo.num_points <= 100
+
+
+def _bowl_on_mug_at(bowl, mug, shift, name: str, latent=None) -> PlaceDemonstration:
+    """A bowl of ``latent`` resting on the canonical mug, moved by ``shift`` (x, y, z) from
+    where it rests centred, recorded as a demonstration."""
+    pose, pre = child_pose_at_rest("bowl_on_mug", bowl, mug)
+    pose[:3, 3] += shift
+    points = bowl.instance_points(latent)
+    return record_placement(
+        name, "bowl", "mug", points @ pose[:3, :3].T + pose[:3, 3], pose, np.ones(3),
+        mug.instance_points(), np.eye(4), pre,
+        np.zeros(bowl.num_components) if latent is None else latent, np.zeros(mug.num_components),
+    )  # fmt: skip
+
+
+def test_of_several_demonstrations_the_one_that_predicts_the_others_is_chosen():
+    """Four demonstrations of a bowl on a mug: three centred within 2 mm (two bowl shapes),
+    one 3 cm off to the side. The odd one predicts every other 3 cm off; each centred one
+    predicts the odd one badly and the others better, and the median over the others keeps
+    it low: the odd one is never the one chosen. Named, it is still used."""
+    from warpgrasp.models.placing.selection import cross_prediction_errors, demonstrated_objects
+    from warpgrasp.pipelines.placement import choose_demonstration
+    from warpgrasp.pipelines.shape import ShapeStage
+
+    bowl, mug = load_model("bowl"), load_model("mug")
+    wider = np.zeros(bowl.num_components)
+    wider[0] = 1.5 * np.sqrt(bowl.explained_variance[0])  # another bowl: 1.5 sd along the first
+    demos = [
+        _bowl_on_mug_at(bowl, mug, [0.03, 0.0, 0.0], "odd"),
+        _bowl_on_mug_at(bowl, mug, [0.0, 0.0, 0.0], "centred"),
+        _bowl_on_mug_at(bowl, mug, [0.0, 0.002, 0.0], "centred_too", wider),
+        _bowl_on_mug_at(bowl, mug, [-0.002, 0.0, 0.001], "centred_as_well"),
+    ]
+    # a demonstration rebuilds its own objects from what it stores
+    placed, parent = demonstrated_objects(demos[1], bowl, mug)
+    pose, _ = child_pose_at_rest("bowl_on_mug", bowl, mug)
+    assert np.abs(placed - (bowl.instance_points() @ pose[:3, :3].T + pose[:3, 3])).max() < 1e-9
+    assert np.abs(parent - mug.instance_points()).max() < 1e-12
+    errors = cross_prediction_errors(demos, bowl, mug)
+    # measured: 14.5 mm for the odd one, 6.5-7.6 mm for the others (the wider bowl, carried by
+    # metric offsets, is put 12.5 mm from where it was shown)
+    assert errors[0] > 0.01 > max(errors[1:]), errors
+    shapes = ShapeStage({"bowl": bowl, "mug": mug})
+    assert choose_demonstration(demos, "bowl", "mug", None, shapes).name != "odd"
+    assert choose_demonstration(demos, "bowl", "mug", "odd", shapes).name == "odd"
+    assert cross_prediction_errors(demos[:1], bowl, mug).tolist() == [0.0]
+
+
+def test_the_placement_store_keeps_files_apart_from_grasp_demonstrations(
+    tmp_path, mug_on_bowl_parts
+):
+    from warpgrasp.pipelines.demonstrations import DemonstrationStore
+    from warpgrasp.pipelines.place_demonstrations import placement_store
+
+    store = placement_store(tmp_path)
+    demo = mug_on_bowl_parts[3]
+    demo.name = "mine"
+    assert store.save(demo) == tmp_path / "placements" / "mine.npz"
+    (tmp_path / "placements" / "broken.npz").write_bytes(b"junk")  # skipped, not fatal
+    assert [d.name for d in store.list()] == ["mine"]
+    assert DemonstrationStore(tmp_path).list() == []  # not a grasp demonstration
+    with pytest.raises(PlaceDemonstrationError, match="letters, digits"):
+        store.check_name("../up")
+    assert store.delete("mine") and not store.delete("mine")

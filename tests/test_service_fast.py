@@ -342,3 +342,79 @@ def test_place_requests_are_checked_and_a_missing_child_is_a_422_naming_it() -> 
         stub.fail = RuntimeError("boom")
         r = client.post("/v1/place", **place_form({"child": "mug", "parent": "mug_tree"}))
         assert r.status_code == 500 and "boom" not in r.text
+
+
+def place_demo_form(**fields: str) -> dict[str, Any]:
+    form = frame_form()
+    form["data"].update({"child": "bowl", "parent": "mug", "name": "mine", **fields})
+    return form
+
+
+def test_place_demonstrations_are_checked_recorded_listed_and_removed(tmp_path, monkeypatch):
+    """POST /v1/place-demonstrations hands the recorder what the form says (a fake recorder at
+    the seam: the real one fits objects), saves the file beside the grasp demonstrations and
+    gives it to the pipeline; a taken name is a 409, bad fields a 422 naming the field, and
+    only the user's demonstrations can be removed."""
+    import copy
+
+    import warpgrasp.pipelines.place_demonstrations as recorder
+    from warpgrasp.pipelines.placement import PlacementError, bundled_placements
+
+    calls: list[dict[str, Any]] = []
+
+    def fake_record(pipeline, frame, child, parent, name, child_px, parent_px, motion, pre, world):
+        calls.append(dict(child=child, child_px=child_px, parent_px=parent_px, motion=motion,
+                          pre=pre, world=world))  # fmt: skip
+        if child == "giraffe":
+            raise PlacementError("child", "no category 'giraffe'")
+        demo = copy.deepcopy(next(d for d in bundled_placements() if d.name == "bowl_on_mug"))
+        demo.name, demo.metadata = name, {"source": "user", "self_error_mm": 1.5}
+        return demo
+
+    monkeypatch.setattr(recorder, "record_place_demonstration", fake_record)
+    with stub_service(demonstrations_dir=tmp_path) as (client, stub):
+        listed = client.get("/v1/place-demonstrations").json()["place_demonstrations"]
+        assert {(d["name"], d["source"]) for d in listed} == {
+            ("bowl_on_mug", "bundled"), ("bottle_in_box", "bundled"), ("mug_on_tree", "bundled")
+        }  # fmt: skip
+        motion = np.eye(4)
+        motion[:3, 3] = [0.1, 0.0, 0.05]
+        r = client.post(
+            "/v1/place-demonstrations",
+            **place_demo_form(
+                motion=json.dumps(motion.tolist()), child_pixel="[3, 4]", pre_place="[0, 0, 0.05]",
+                frame_of_pose="world",
+            ),
+        )  # fmt: skip
+        assert r.status_code == 201, r.text
+        assert (r.json()["name"], r.json()["source"], r.json()["points"]) == ("mine", "user", 100)
+        assert calls[-1] == dict(child="bowl", child_px=(3, 4), parent_px=None,
+                                 motion=motion.tolist(), pre=[0.0, 0.0, 0.05], world=True)  # fmt: skip
+        assert (tmp_path / "placements" / "mine.npz").exists()
+        assert [d.name for d in stub.user_placements] == ["mine"]
+        listed = client.get("/v1/place-demonstrations").json()["place_demonstrations"]
+        assert ("mine", "user") in {(d["name"], d["source"]) for d in listed}
+        for taken in ("mine", "bowl_on_mug"):
+            r = client.post("/v1/place-demonstrations", **place_demo_form(name=taken))
+            assert r.status_code == 409 and r.json()["field"] == "name", r.text
+        n_calls = len(calls)
+        for field, value in [
+            ("child_pixel", "[1]"),
+            ("parent_pixel", "nope"),
+            ("pre_place", "[0, 0]"),
+            ("motion", "{not json"),
+            ("frame_of_pose", "sky"),
+            ("name", "../evil"),
+        ]:
+            r = client.post("/v1/place-demonstrations", **place_demo_form(**{field: value}))
+            assert r.status_code == 422 and r.json()["field"] == field, (field, r.text)
+        assert len(calls) == n_calls  # none of them reached the recorder
+        r = client.post("/v1/place-demonstrations", **place_demo_form(child="giraffe", name="g"))
+        assert r.status_code == 422 and r.json()["field"] == "child", r.text
+        assert not (tmp_path / "placements" / "g.npz").exists()
+        r = client.delete("/v1/place-demonstrations/bowl_on_mug")
+        assert r.status_code == 409, r.text
+        assert client.delete("/v1/place-demonstrations/nobody").status_code == 404
+        assert client.delete("/v1/place-demonstrations/mine").status_code == 200
+        assert not (tmp_path / "placements" / "mine.npz").exists()
+        assert stub.user_placements == []

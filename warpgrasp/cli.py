@@ -205,7 +205,11 @@ def cmd_place(args: argparse.Namespace) -> int:
         raise CLIError(
             f"--{'-'.join(map(str, err['loc'])).replace('_', '-')}: {err['msg']}"
         ) from None
+    from .pipelines.place_demonstrations import placement_store
+
     _, pipeline = load_pipeline(settings)
+    # the user's placement demonstrations too, as the service chooses from them
+    pipeline.set_user_placements(placement_store(settings.demonstrations_dir).list())
     try:
         result = pipeline.place(frame, request)
     except PlacementError as exc:
@@ -221,6 +225,101 @@ def cmd_place(args: argparse.Namespace) -> int:
         )
     else:
         print(text)
+    return 0
+
+
+def _place_demo_store(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from .pipelines.place_demonstrations import placement_store
+    from .settings import Settings, SettingsError
+
+    try:
+        folder = args.dir or Settings.from_env().demonstrations_dir
+    except SettingsError as exc:
+        raise CLIError(str(exc)) from None
+    return placement_store(folder)
+
+
+def _numbers(text: str | None, count: int, option: str, kind: type) -> tuple | None:
+    """``x,y[,z]`` from the command line, or None."""
+    if text is None:
+        return None
+    try:
+        values = tuple(kind(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count:
+        raise CLIError(f"{option} takes {count} comma-separated numbers, got {text!r}")
+    return values
+
+
+def cmd_place_demo(args: argparse.Namespace) -> int:
+    from .models.placing.demonstration import PlaceDemonstrationError
+    from .pipelines.placement import bundled_placements
+
+    store = _place_demo_store(args)
+    if args.place_demo_command == "list":
+        for d in bundled_placements() + store.list():
+            err = d.metadata.get("self_error_mm")
+            print(
+                f"{d.name:<24} {d.child:>8} on {d.parent:<9} {d.num_points:>3} points, "
+                f"{d.metadata.get('source', 'bundled')}"
+                + ("" if err is None else f", self-error {err} mm")
+            )
+        return 0
+    if args.place_demo_command == "rm":
+        if any(d.name == args.name for d in bundled_placements()):
+            raise CLIError(f"{args.name!r} is a bundled placement demonstration")
+        try:
+            if not store.delete(args.name):
+                raise CLIError(f"no placement demonstration named {args.name!r} in {store.folder}")
+        except PlaceDemonstrationError as exc:
+            raise CLIError(str(exc)) from None
+        print(f"removed {args.name}")
+        return 0
+    from .frames import FrameError, RGBDFrame, parse_pose
+    from .pipelines.factory import load_pipeline
+    from .pipelines.place_demonstrations import record_place_demonstration
+    from .pipelines.placement import PlacementError
+    from .settings import Settings, SettingsError
+
+    try:
+        store.check_name(args.name)
+    except PlaceDemonstrationError as exc:
+        raise CLIError(f"--name: {exc}") from None
+    if any(d.name == args.name for d in bundled_placements() + store.list()):
+        raise CLIError(f"a placement demonstration {args.name!r} exists; remove it first")
+    child_px = _numbers(args.child_pixel, 2, "--child-pixel", int)
+    parent_px = _numbers(args.parent_pixel, 2, "--parent-pixel", int)
+    pre = _numbers(args.pre_place, 3, "--pre-place", float)
+    try:
+        frame = RGBDFrame.load(args.frame_dir)
+        motion = (
+            None
+            if args.motion is None
+            else parse_pose(json.loads(Path(args.motion).read_text()), "--motion")
+        )
+    except FrameError as exc:
+        raise CLIError(str(exc)) from None
+    except (OSError, ValueError) as exc:
+        raise CLIError(
+            f"--motion: need a JSON file holding a 4x4 matrix or a pose object ({exc})"
+        ) from None
+    try:  # the pipeline POST /v1/place-demonstrations runs, from the same settings
+        _, pipeline = load_pipeline(Settings.from_env())
+    except SettingsError as exc:
+        raise CLIError(str(exc)) from None
+    try:
+        demo = record_place_demonstration(
+            pipeline, frame, args.child, args.parent, args.name, child_px, parent_px,  # type: ignore[arg-type]
+            motion, pre, args.world,
+        )  # fmt: skip
+    except PlacementError as exc:
+        raise CLIError(f"--{exc.field.replace('_', '-')}: {str(exc).split(': ', 1)[1]}") from None
+    path = store.save(demo)
+    print(
+        f"wrote {path}: {demo.child} on {demo.parent}, {demo.num_points} points, "
+        f"self-error {demo.metadata['self_error_mm']} mm"
+    )
     return 0
 
 
@@ -712,6 +811,39 @@ def build_parser() -> argparse.ArgumentParser:
         )
     dsub.choices["rm"].add_argument("name")
     d.set_defaults(func=cmd_demo)
+
+    q = sub.add_parser("place-demo", help="placement demonstrations: add, list, rm")
+    qsub = q.add_subparsers(dest="place_demo_command", required=True)
+    qa = qsub.add_parser(
+        "add",
+        help="record a placement from a saved frame: the child placed on the parent, or the "
+        "moment before with --motion",
+    )
+    qa.add_argument("frame_dir")
+    qa.add_argument("--child", required=True, help="the object placed: mug, bowl, bottle")
+    qa.add_argument("--parent", required=True, help="what it is placed on: mug_tree, mug, open_box")
+    qa.add_argument("--name", required=True)
+    qa.add_argument("--child-pixel", help="x,y on the child")
+    qa.add_argument("--parent-pixel", help="x,y on the parent")
+    qa.add_argument(
+        "--motion", help="JSON file: 4x4 motion of the child from the frame to its placement"
+    )
+    qa.add_argument(
+        "--pre-place", help="x,y,z metres: where the last motion starts, from the place"
+    )
+    qa.add_argument(
+        "--world", action="store_true", help="motion and pre-place in the world frame (extrinsics)"
+    )
+    for sp in (
+        qa,
+        qsub.add_parser("list", help="list the placement demonstrations, bundled and yours"),
+        qsub.add_parser("rm", help="remove one of yours"),
+    ):
+        sp.add_argument(
+            "--dir", help="demonstrations folder (default: WARPGRASP_DEMONSTRATIONS_DIR)"
+        )
+    qsub.choices["rm"].add_argument("name")
+    q.set_defaults(func=cmd_place_demo)
 
     rp = sub.add_parser(
         "replay", help="every frame of a folder of saved frames or a .bag/.db3 recording"

@@ -168,6 +168,42 @@ class _Core:
             req["data"]["pixel"] = json.dumps([int(v) for v in pixel])
         return req
 
+    def place_demonstration_request(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None,
+        camera: Any,
+        child: str,
+        parent: str,
+        name: str,
+        child_pixel: Any = None,
+        parent_pixel: Any = None,
+        motion: Any = None,
+        pre_place: Any = None,
+        frame_of_pose: str = "camera",
+    ) -> dict[str, Any]:
+        """The POST /v1/place-demonstrations form; ``motion`` is parsed here as the server
+        parses it, so a bad one fails before the upload (FrameError naming motion)."""
+        req = self.predict_request(color, depth, camera, {})
+        data = {
+            "camera": req["data"]["camera"],
+            "child": child,
+            "parent": parent,
+            "name": name,
+            "frame_of_pose": frame_of_pose,
+        }
+        if motion is not None:
+            data["motion"] = json.dumps(parse_pose(motion, "motion").tolist())
+        for key, value, kind in (
+            ("child_pixel", child_pixel, int),
+            ("parent_pixel", parent_pixel, int),
+            ("pre_place", pre_place, float),
+        ):
+            if value is not None:
+                data[key] = json.dumps([kind(v) for v in value])
+        req["data"] = data
+        return req
+
     def delay(self, attempt: int, response: httpx.Response | None) -> float | None:
         """Seconds to wait before retry number ``attempt`` (0-based), or None: do not retry."""
         if attempt >= self.max_retries:
@@ -315,6 +351,37 @@ class Client:
     def delete_demonstration(self, name: str) -> None:
         self._send("DELETE", f"/v1/demonstrations/{quote(name, safe='')}")
 
+    def add_place_demonstration(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        *,
+        child: str,
+        parent: str,
+        name: str,
+        child_pixel: Any = None,
+        parent_pixel: Any = None,
+        motion: Any = None,
+        pre_place: Any = None,
+        frame_of_pose: str = "camera",
+    ) -> dict[str, Any]:
+        """Record a placement demonstration (POST /v1/place-demonstrations): the frame shows
+        the child placed on the parent, or, with ``motion`` (4x4: where the child goes from
+        where it is), the moment before. Returns the recorded demonstration."""
+        req = self._core.place_demonstration_request(
+            color, depth, camera, child, parent, name, child_pixel, parent_pixel, motion,
+            pre_place, frame_of_pose,
+        )  # fmt: skip
+        return self._send("POST", "/v1/place-demonstrations", **req)
+
+    def place_demonstrations(self) -> list[dict[str, Any]]:
+        """Every placement demonstration on the server, bundled and the user's."""
+        return list(self._send("GET", "/v1/place-demonstrations")["place_demonstrations"])
+
+    def delete_place_demonstration(self, name: str) -> None:
+        self._send("DELETE", f"/v1/place-demonstrations/{quote(name, safe='')}")
+
     def health(self) -> bool:
         try:
             return self._http.get("/healthz").status_code == 200
@@ -419,6 +486,37 @@ class AsyncClient:
 
     async def delete_demonstration(self, name: str) -> None:
         await self._send("DELETE", f"/v1/demonstrations/{quote(name, safe='')}")
+
+    async def add_place_demonstration(
+        self,
+        color: ImageLike | RGBDFrame,
+        depth: ImageLike | None = None,
+        camera: Any = None,
+        *,
+        child: str,
+        parent: str,
+        name: str,
+        child_pixel: Any = None,
+        parent_pixel: Any = None,
+        motion: Any = None,
+        pre_place: Any = None,
+        frame_of_pose: str = "camera",
+    ) -> dict[str, Any]:
+        """Record a placement demonstration (POST /v1/place-demonstrations): the frame shows
+        the child placed on the parent, or, with ``motion`` (4x4: where the child goes from
+        where it is), the moment before. Returns the recorded demonstration."""
+        req = self._core.place_demonstration_request(
+            color, depth, camera, child, parent, name, child_pixel, parent_pixel, motion,
+            pre_place, frame_of_pose,
+        )  # fmt: skip
+        return await self._send("POST", "/v1/place-demonstrations", **req)
+
+    async def place_demonstrations(self) -> list[dict[str, Any]]:
+        """Every placement demonstration on the server, bundled and the user's."""
+        return list((await self._send("GET", "/v1/place-demonstrations"))["place_demonstrations"])
+
+    async def delete_place_demonstration(self, name: str) -> None:
+        await self._send("DELETE", f"/v1/place-demonstrations/{quote(name, safe='')}")
 
     async def aclose(self) -> None:
         await self._http.aclose()

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import re
 import threading
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -22,28 +23,49 @@ from ..models.grasping.gripper import GRIPPERS
 from ..models.shape.inference import Mode
 from .predict import Pipeline
 
+
+class _Saved(Protocol):
+    name: str
+
+    def save(self, path: str | Path) -> Path: ...
+
+
+D = TypeVar("D", bound=_Saved)
+
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
-class DemonstrationStore:
-    """A folder of demonstration files, ``NAME.npz``; safe to use from several threads."""
+class DemonstrationStore(Generic[D]):
+    """A folder of demonstration files, ``NAME.npz``; safe to use from several threads.
+    Grasp demonstrations by default; ``load`` and ``error`` make it a store of another kind
+    (the placement demonstrations, in a folder of their own beside them)."""
 
-    def __init__(self, folder: str | Path):
+    def __init__(
+        self,
+        folder: str | Path,
+        load: Callable[[Path], D] = Demonstration.load,  # type: ignore[assignment]
+        error: type[ValueError] = DemonstrationError,
+    ):
         self.folder = Path(folder).expanduser()
         self.folder.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._load, self._error = load, error
+
+    def check_name(self, name: str) -> None:
+        """Raise the store's error unless ``name`` can name a file here."""
+        if not NAME.match(name):
+            raise self._error(f"name {name!r}: use 1-64 letters, digits, '.', '_' or '-'")
 
     def _path(self, name: str) -> Path:
-        if not NAME.match(name):
-            raise DemonstrationError(f"name {name!r}: use 1-64 letters, digits, '.', '_' or '-'")
+        self.check_name(name)
         return self.folder / f"{name}.npz"
 
-    def list(self) -> list[Demonstration]:
+    def list(self) -> list[D]:
         out = []
         for p in sorted(self.folder.glob("*.npz")):
             try:
-                out.append(Demonstration.load(p))
-            except DemonstrationError:
+                out.append(self._load(p))
+            except self._error:
                 continue  # a broken file is skipped, not fatal
         return out
 
@@ -60,7 +82,7 @@ class DemonstrationStore:
             out.append((p.name, st.st_mtime_ns, st.st_size))
         return tuple(out)
 
-    def save(self, demo: Demonstration) -> Path:
+    def save(self, demo: D) -> Path:
         with self._lock:
             return demo.save(self._path(demo.name))
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 import uuid
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,8 +16,9 @@ from ..frames import RGBDFrame
 from ..models.grasping.collision import colliding_counts
 from ..models.placing.demonstration import PlaceDemonstration
 from ..models.placing.predict import predict_placement
+from ..models.placing.selection import cross_prediction_errors
 from ..results import Grasp, PlaceRequest, PlaceResult, Pose
-from .shape import ShapedObject, shaped_result
+from .shape import ShapedObject, ShapeStage, shaped_result
 
 if TYPE_CHECKING:
     from .predict import Pipeline
@@ -40,9 +41,15 @@ def bundled_placements() -> list[PlaceDemonstration]:
 
 
 def choose_demonstration(
-    demos: list[PlaceDemonstration], child: str, parent: str, name: str | None
+    demos: list[PlaceDemonstration],
+    child: str,
+    parent: str,
+    name: str | None,
+    shapes: ShapeStage | None = None,
 ) -> PlaceDemonstration:
-    """The demonstration named ``name``, else the first for this child and parent."""
+    """The demonstration named ``name``; else, of those for this child and parent, the one
+    that predicts the others' placements best (models/placing/selection; with ``shapes``,
+    whose models rebuild each demonstration's objects), else the first."""
     if name is not None:
         named = [d for d in demos if d.name == name]
         if not named:
@@ -57,14 +64,29 @@ def choose_demonstration(
                 f"{name!r} places a {demo.child} on a {demo.parent}, not a {child} on a {parent}",
             )
         return demo
-    for d in demos:
-        if (d.child, d.parent) == (child, parent):
-            return d
-    pairs = sorted({f"{d.child} on {d.parent}" for d in demos})
-    raise PlacementError(
-        "parent",
-        f"no placement demonstration puts a {child} on a {parent}; known: {', '.join(pairs)}",
+    mine = [d for d in demos if (d.child, d.parent) == (child, parent)]
+    if not mine:
+        pairs = sorted({f"{d.child} on {d.parent}" for d in demos})
+        raise PlacementError(
+            "parent",
+            f"no placement demonstration puts a {child} on a {parent}; known: {', '.join(pairs)}",
+        )
+    if len(mine) == 1 or shapes is None:
+        return mine[0]
+    errors = cross_prediction_errors(
+        mine, shapes.fitters[child].model, shapes.fitters[parent].model
     )
+    return mine[int(np.argmin(errors))]
+
+
+def categories(shapes: ShapeStage, child: str, parent: str) -> tuple[str, str]:
+    """The child's and the parent's categories, from a category name or a synonym."""
+    child_cat, parent_cat = shapes.category_for(child), shapes.category_for(parent)
+    if child_cat is None:
+        raise PlacementError("child", f"no category {child!r}; known: {sorted(shapes.fitters)}")
+    if parent_cat is None:
+        raise PlacementError("parent", f"no category {parent!r}; known: {sorted(shapes.fitters)}")
+    return child_cat, parent_cat
 
 
 def _pick(
@@ -91,42 +113,83 @@ def _pick(
     return max(named, key=lambda i: shaped[i].cloud.score)
 
 
+@dataclass
+class FittedPair:
+    """A child and a parent found in one frame and fitted as their categories."""
+
+    child: ShapedObject
+    parent: ShapedObject
+    child_id: int  # their indices among the frame's objects
+    parent_id: int
+    up: np.ndarray | None  # the table's normal and offset, None without a table
+    offset: float | None
+    perception_s: float
+    shape_s: float
+
+
+def fit_pair(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    child_cat: str,
+    parent_cat: str,
+    child_id: int | None,
+    parent_id: int | None,
+    seed: int = 0,
+    pixels: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None),
+) -> FittedPair:
+    """Find the child and the parent (by id, by a pixel on each, else the best-scored object
+    of each category) and fit both as their categories."""
+    t0 = time.perf_counter()
+    shapes = pipeline.shapes
+    seen = pipeline.perception(frame, None, None)
+    t1 = time.perf_counter()
+    for field, px in zip(("child", "parent"), pixels, strict=True):
+        if px is not None:
+            at = _at_pixel([o.mask for o in seen.objects], px, field)
+            child_id, parent_id = (at, parent_id) if field == "child" else (child_id, at)
+    up = seen.plane.normal if seen.plane is not None else None
+    offset = seen.plane.offset if seen.plane is not None else None
+    # only the two categories are named: what else is in the frame is no concern of the
+    # placement, and naming it among every category was most of the time (measured 2.5-4.6 s
+    # of 3.2-5.8 s on synthetic frames)
+    shaped = shapes.shape_many(seen.objects, up, offset, [child_cat, parent_cat], seed=seed)
+    ci = _pick(shaped, child_cat, child_id, "child", None)
+    pi = _pick(shaped, parent_cat, parent_id, "parent", ci)
+    # an object picked by id or pixel is fitted as the demonstration's category, whatever it
+    # was named
+    for i, cat in ((ci, child_cat), (pi, parent_cat)):
+        if shaped[i].label != cat or shaped[i].fit is None:
+            shaped[i] = shapes.shape_many(
+                [replace(seen.objects[i], label=cat)], up, offset, seed=seed
+            )[0]
+    return FittedPair(shaped[ci], shaped[pi], ci, pi, up, offset, t1 - t0, time.perf_counter() - t1)
+
+
+def _at_pixel(masks: list[np.ndarray], pixel: tuple[int, int], field: str) -> int:
+    """The index of the object whose mask holds ``pixel`` (x, y)."""
+    x, y = pixel
+    for i, m in enumerate(masks):
+        if 0 <= y < m.shape[0] and 0 <= x < m.shape[1] and m[y, x]:
+            return i
+    raise PlacementError(f"{field}_pixel", f"no object at pixel ({x}, {y})")
+
+
 def place(
     pipeline: Pipeline, frame: RGBDFrame, request: PlaceRequest, demos: list[PlaceDemonstration]
 ) -> PlaceResult:
     """Serve one placement request on one frame."""
     t0 = time.perf_counter()
     shapes = pipeline.shapes
-    child_cat, parent_cat = shapes.category_for(request.child), shapes.category_for(request.parent)
-    if child_cat is None:
-        raise PlacementError(
-            "child", f"no category {request.child!r}; known: {sorted(shapes.fitters)}"
-        )
-    if parent_cat is None:
-        raise PlacementError(
-            "parent", f"no category {request.parent!r}; known: {sorted(shapes.fitters)}"
-        )
-    demo = choose_demonstration(demos, child_cat, parent_cat, request.demonstration)
-    seen = pipeline.perception(frame, None, None)
-    timings = {"perception_ms": (time.perf_counter() - t0) * 1000}
-    t1 = time.perf_counter()
-    up = seen.plane.normal if seen.plane is not None else None
-    offset = seen.plane.offset if seen.plane is not None else None
-    # only the two categories are named: what else is in the frame is no concern of the
-    # placement, and naming it among every category was most of the time (measured 2.5-4.6 s
-    # of 3.2-5.8 s on synthetic frames)
-    shaped = shapes.shape_many(seen.objects, up, offset, [child_cat, parent_cat], seed=request.seed)
-    ci = _pick(shaped, child_cat, request.child_id, "child", None)
-    pi = _pick(shaped, parent_cat, request.parent_id, "parent", ci)
-    # an object picked by id is fitted as the demonstration's category, whatever it was named
-    for i, cat in ((ci, child_cat), (pi, parent_cat)):
-        if shaped[i].label != cat or shaped[i].fit is None:
-            shaped[i] = shapes.shape_many(
-                [replace(seen.objects[i], label=cat)], up, offset, seed=request.seed
-            )[0]
-    child, parent = shaped[ci], shaped[pi]
+    child_cat, parent_cat = categories(shapes, request.child, request.parent)
+    demo = choose_demonstration(demos, child_cat, parent_cat, request.demonstration, shapes)
+    pair = fit_pair(
+        pipeline, frame, child_cat, parent_cat, request.child_id, request.parent_id, request.seed
+    )
+    child, parent, ci, pi, up, offset = (
+        pair.child, pair.parent, pair.child_id, pair.parent_id, pair.up, pair.offset,
+    )  # fmt: skip
     assert child.fit is not None and parent.fit is not None
-    timings["shape_ms"] = (time.perf_counter() - t1) * 1000
+    timings = {"perception_ms": pair.perception_s * 1000, "shape_ms": pair.shape_s * 1000}
     placement = predict_placement(
         demo, child.fit, parent.fit, refine=request.refine,
         child_observed=child.cloud.points, parent_observed=parent.cloud.points,

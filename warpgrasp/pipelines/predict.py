@@ -56,6 +56,7 @@ class Pipeline:
         )
         self.grasps = GraspStage(demos, gripper)
         self.placements: list[PlaceDemonstration] | None = None  # loaded on the first place()
+        self.user_placements: list[PlaceDemonstration] = []
 
     def set_user_demonstrations(self, demos: list[Demonstration]) -> None:
         """Replace the user demonstrations (bundled ones stay); one atomic swap, so a predict
@@ -67,13 +68,24 @@ class Pipeline:
             merged.setdefault(d.category, []).append(d)
         self.grasps.demos = merged
 
-    def place(self, frame: RGBDFrame, request: PlaceRequest) -> PlaceResult:
-        """Where ``request.child`` goes on ``request.parent`` in this frame (pipelines/placement)."""
-        from .placement import bundled_placements, place
+    def set_user_placements(self, demos: list[PlaceDemonstration]) -> None:
+        """Replace the user placement demonstrations (the bundled ones stay): one swap, as
+        :meth:`set_user_demonstrations` does."""
+        self.user_placements = list(demos)
+
+    def all_placements(self) -> list[PlaceDemonstration]:
+        """The bundled placement demonstrations, then the user's."""
+        from .placement import bundled_placements
 
         if self.placements is None:
             self.placements = bundled_placements()
-        return place(self, frame, request, self.placements)
+        return self.placements + self.user_placements
+
+    def place(self, frame: RGBDFrame, request: PlaceRequest) -> PlaceResult:
+        """Where ``request.child`` goes on ``request.parent`` in this frame (pipelines/placement)."""
+        from .placement import place
+
+        return place(self, frame, request, self.all_placements())
 
     def predict(self, frame: RGBDFrame, options: PredictOptions | None = None) -> PredictResult:
         opts = options or PredictOptions()

@@ -77,6 +77,8 @@ class ServiceState:
         self.metrics = Metrics()
         self.demos: Any = None  # the DemonstrationStore, once loaded
         self.demos_seen: tuple[Any, ...] | None = None  # its signature the pipeline holds
+        self.place_demos: Any = None  # the placement demonstrations' store, once loaded
+        self.place_demos_seen: tuple[Any, ...] | None = None
 
     def start_pool(self) -> ThreadPoolExecutor:
         self.pool = ThreadPoolExecutor(
@@ -89,11 +91,13 @@ class ServiceState:
         one that runs it (measured: a pipeline built on another thread predicted tabletop_04
         in 7.2-7.9 s instead of 3.4-4.6 s, every torch op of the worker slower)."""
         from ..pipelines.demonstrations import DemonstrationStore
+        from ..pipelines.place_demonstrations import placement_store
 
         self.device = self.settings.resolved_device()
         self.shape_models, self.pipeline = self.build(self.settings, self.device)
 
         self.demos = DemonstrationStore(self.settings.demonstrations_dir)
+        self.place_demos = placement_store(self.settings.demonstrations_dir)
         self.sync_demonstrations()
         self.warm_up()
         # what is loaded now lives as long as the service: out of the collector's sight, a
@@ -111,6 +115,10 @@ class ServiceState:
         if seen != self.demos_seen:
             self.pipeline.set_user_demonstrations(self.demos.list())
             self.demos_seen = seen
+        seen = self.place_demos.signature()
+        if seen != self.place_demos_seen:
+            self.pipeline.set_user_placements(self.place_demos.list())
+            self.place_demos_seen = seen
 
     def warm_up(self) -> None:
         """One rendered frame through the pipeline before the service says it is ready: first
@@ -455,6 +463,7 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             )
         except FrameError as exc:
             return _error(422, str(exc), exc.field.split(".")[0])
+        state.sync_demonstrations()
         outcome = await _in_pool(state.pipeline.place, frame, req)
         if isinstance(outcome, Response):
             return outcome
@@ -622,6 +631,136 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             return _error(422, str(exc), "name")
         if not gone:
             return _error(404, f"no demonstration named {name!r}", "name")
+        state.sync_demonstrations()
+        return JSONResponse({"deleted": name})
+
+    def _place_demo_json(d: Any) -> dict[str, Any]:
+        return _finite(
+            {
+                "name": d.name,
+                "child": d.child,
+                "parent": d.parent,
+                "points": d.num_points,
+                "source": d.metadata.get("source", "bundled"),
+                **{k: v for k, v in d.metadata.items() if k not in ("name", "source")},
+            }
+        )
+
+    @app.get("/v1/place-demonstrations", tags=["place"])
+    def list_place_demonstrations() -> dict[str, Any]:
+        """Every placement demonstration /v1/place chooses from: the bundled ones, then the
+        user's (``source`` says which)."""
+        if not state.ready:
+            return {"place_demonstrations": []}
+        state.sync_demonstrations()
+        return {
+            "place_demonstrations": [_place_demo_json(d) for d in state.pipeline.all_placements()]
+        }
+
+    @app.post(
+        "/v1/place-demonstrations",
+        tags=["place"],
+        status_code=201,
+        responses={
+            409: {"description": "a placement demonstration of that name exists"},
+            422: {"description": "malformed input, or a child or parent not in the frame"},
+        },
+    )
+    async def add_place_demonstration(
+        color: ColorUpload,
+        depth: DepthUpload,
+        camera: CameraText,
+        child: Annotated[str, Form(description="the child's category: mug, bowl, bottle")],
+        parent: Annotated[str, Form(description="the parent's category: mug_tree, mug, open_box")],
+        name: Annotated[str, Form(description="a name for the demonstration")],
+        child_pixel: Annotated[str | None, Form(description="[x, y] on the child")] = None,
+        parent_pixel: Annotated[str | None, Form(description="[x, y] on the parent")] = None,
+        motion: Annotated[
+            str | None,
+            Form(
+                description="JSON 4x4 or pose object: the child's motion from where the frame "
+                "shows it to its placement; leave out when the frame shows it placed"
+            ),
+        ] = None,
+        pre_place: Annotated[
+            str | None,
+            Form(description="[x, y, z] metres: where the last motion starts, from the placement"),
+        ] = None,
+        frame_of_pose: Annotated[
+            str, Form(description="camera | world (needs extrinsics): the frame of motion")
+        ] = "camera",
+    ) -> Response:
+        """Record a placement demonstration from one frame; from then on /v1/place chooses
+        between it and the others of its task (or uses it by name)."""
+        from ..pipelines.place_demonstrations import record_place_demonstration
+
+        if not state.ready:
+            return _loading()
+        parsed: dict[str, Any] = {}
+        for field, text, size in (
+            ("child_pixel", child_pixel, 2),
+            ("parent_pixel", parent_pixel, 2),
+            ("pre_place", pre_place, 3),
+        ):
+            if text is None:
+                continue
+            try:
+                value = json.loads(text)
+                if not isinstance(value, list) or len(value) != size:
+                    raise ValueError(f"need a list of {size} numbers")
+                parsed[field] = [int(v) if size == 2 else float(v) for v in value]
+            except (json.JSONDecodeError, TypeError, ValueError) as exc:
+                return _error(422, f"{field}: need a JSON list of {size} numbers ({exc})", field)
+        try:
+            motion_v = json.loads(motion) if motion is not None else None
+        except json.JSONDecodeError as exc:
+            return _error(422, f"motion: not valid JSON ({exc})", "motion")
+        if frame_of_pose not in ("camera", "world"):
+            return _error(422, "frame_of_pose: must be camera or world", "frame_of_pose")
+        try:
+            frame = await _decode_frame(
+                await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
+            )
+        except FrameError as exc:
+            return _error(422, str(exc), exc.field.split(".")[0])
+        if any(d.name == name for d in state.pipeline.all_placements()):
+            return _error(
+                409, f"name: a placement demonstration {name!r} exists; DELETE it first", "name"
+            )
+        try:
+            state.place_demos.check_name(name)
+        except ValueError as exc:
+            return _error(422, str(exc), "name")
+
+        def record() -> Any:
+            demo = record_place_demonstration(
+                state.pipeline, frame, child, parent, name,
+                tuple(parsed["child_pixel"]) if "child_pixel" in parsed else None,
+                tuple(parsed["parent_pixel"]) if "parent_pixel" in parsed else None,
+                motion_v, parsed.get("pre_place"), frame_of_pose == "world",
+            )  # fmt: skip
+            state.place_demos.save(demo)
+            return demo
+
+        outcome = await _in_pool(record)
+        if isinstance(outcome, Response):
+            return outcome
+        state.sync_demonstrations()
+        return JSONResponse(_place_demo_json(outcome), status_code=201)
+
+    @app.delete("/v1/place-demonstrations/{name}", tags=["place"])
+    def delete_place_demonstration(name: str) -> JSONResponse:
+        if not state.ready:
+            return _loading()
+        bundled = [d for d in state.pipeline.all_placements() if d.metadata.get("source") != "user"]
+        if any(d.name == name for d in bundled):
+            return _error(409, f"{name!r} is a bundled placement demonstration", "name")
+        try:
+            gone = state.place_demos.delete(name)
+        except ValueError as exc:
+            return _error(422, str(exc), "name")
+        if not gone:
+            return _error(404, f"no placement demonstration named {name!r}", "name")
         state.sync_demonstrations()
         return JSONResponse({"deleted": name})
 

@@ -165,6 +165,7 @@ def record_placement(
     pre_place_m: np.ndarray,
     child_latent: np.ndarray | None = None,
     parent_latent: np.ndarray | None = None,
+    parent_scale: np.ndarray | None = None,
 ) -> PlaceDemonstration:
     """A demonstration from both fitted objects at the placement, in one frame.
 
@@ -197,7 +198,7 @@ def record_placement(
         np.zeros(0) if child_latent is None else np.asarray(child_latent, np.float64),
         np.asarray(child_scale, np.float64),
         np.zeros(0) if parent_latent is None else np.asarray(parent_latent, np.float64),
-        np.ones(3),
+        np.ones(3) if parent_scale is None else np.asarray(parent_scale, np.float64),
     )
 
 

@@ -1,0 +1,140 @@
+"""Placement demonstrations from the user: a frame with the child already placed on the parent
+(a mug hung on its tree, a bowl on a mug), or a frame before the placement plus the child's
+motion to it. Both objects are fitted as ``/v1/place`` fits them, the placement is recorded on
+those fits (models/placing), and the file goes in its own folder beside the grasp
+demonstrations, from where ``/v1/place`` chooses between demonstrations of one task."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..frames import FrameError, RGBDFrame, parse_pose
+from ..models.placing.demonstration import (
+    PlaceDemonstration,
+    PlaceDemonstrationError,
+    record_placement,
+    transfer_placement,
+)
+from ..models.placing.selection import surface_gap_m
+from .demonstrations import DemonstrationStore
+from .placement import PlacementError, categories, fit_pair
+
+if TYPE_CHECKING:
+    from .predict import Pipeline
+
+PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
+PLACEMENTS_FOLDER = "placements"  # under the grasp demonstrations' folder
+
+
+def placement_store(demonstrations_dir: str | Path) -> DemonstrationStore[PlaceDemonstration]:
+    """The user's placement demonstrations: ``placements/`` in the demonstrations folder."""
+    return DemonstrationStore(
+        Path(demonstrations_dir).expanduser() / PLACEMENTS_FOLDER,
+        PlaceDemonstration.load,
+        PlaceDemonstrationError,
+    )
+
+
+def record_place_demonstration(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    child: str,
+    parent: str,
+    name: str,
+    child_pixel: tuple[int, int] | None = None,
+    parent_pixel: tuple[int, int] | None = None,
+    motion: Any = None,
+    pre_place_m: Any = None,
+    world: bool = False,
+) -> PlaceDemonstration:
+    """Fit the child and the parent in ``frame`` and record the placement.
+
+    ``motion``: None when the frame shows the child placed; else the child's motion from where
+    it is in the frame to its placement (a 4x4 or pose object, camera frame, or world frame
+    with ``world`` and the frame's extrinsics). ``pre_place_m``: where the last motion starts,
+    from the placement (x, y, z metres, the same frame); default 5 cm back along the motion's
+    translation, or 5 cm up from the table for a frame of the placement itself."""
+    child_cat, parent_cat = categories(pipeline.shapes, child, parent)
+    ext = frame.camera.extrinsics
+    if world and ext is None:
+        raise PlacementError("frame_of_pose", "a world-frame motion needs camera.extrinsics")
+    to_camera = np.eye(4) if not world else np.linalg.inv(ext)  # type: ignore[arg-type]
+    move = np.eye(4)
+    if motion is not None:
+        try:
+            move = parse_pose(motion, "motion")
+        except FrameError as exc:
+            raise PlacementError("motion", str(exc).split(": ", 1)[-1]) from None
+        if world:
+            move = to_camera @ move @ np.linalg.inv(to_camera)
+    pre = _pre_place(pre_place_m, move, to_camera)
+    pair = fit_pair(
+        pipeline, frame, child_cat, parent_cat, None, None, 0, (child_pixel, parent_pixel)
+    )
+    c_fit, p_fit = pair.child.fit, pair.parent.fit
+    assert c_fit is not None and p_fit is not None
+    if motion is None and pair.up is not None and pre_place_m is None:
+        pre = pair.up * PRE_PLACE_M
+    placed = move @ c_fit.pose
+    try:
+        demo = record_placement(
+            name,
+            child_cat,
+            parent_cat,
+            c_fit.completed @ move[:3, :3].T + move[:3, 3],
+            placed,
+            c_fit.scale,
+            p_fit.completed,
+            p_fit.pose,
+            pre,
+            c_fit.latent,
+            p_fit.latent,
+            p_fit.scale,
+        )
+    except PlaceDemonstrationError as exc:
+        raise PlacementError("demonstration", str(exc)) from None
+    # the paper's check of a demonstration: predict it back from a second, independent fit of
+    # both objects; the error says how well the frame pins the placement down
+    again = fit_pair(pipeline, frame, child_cat, parent_cat, pair.child_id, pair.parent_id, seed=1)
+    assert again.child.fit is not None and again.parent.fit is not None
+    back = transfer_placement(
+        demo,
+        again.child.fit.completed,
+        again.child.fit.pose,
+        again.parent.fit.completed,
+        again.parent.fit.pose,
+    )
+    # where the child in the frame would go, by the second fits, and where it was put
+    predicted = c_fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]
+    wanted = c_fit.completed @ move[:3, :3].T + move[:3, 3]
+    demo.metadata.update(
+        {
+            "source": "user",
+            "self_error_mm": round(surface_gap_m(predicted, wanted) * 1000, 2),
+            "frame_id": frame.frame_id,
+            "child_id": pair.child_id,
+            "parent_id": pair.parent_id,
+            "placed_in_frame": motion is None,
+            "child_fit_observed_mm": round(c_fit.observed_chamfer_m * 1000, 2),
+            "parent_fit_observed_mm": round(p_fit.observed_chamfer_m * 1000, 2),
+        }
+    )
+    return demo
+
+
+def _pre_place(value: Any, move: np.ndarray, to_camera: np.ndarray) -> np.ndarray:
+    """The pre-place offset in the camera frame: the given one, else back along the motion."""
+    if value is not None:
+        try:
+            v = np.asarray(value, dtype=np.float64).reshape(3)
+        except (TypeError, ValueError):
+            raise PlacementError("pre_place", "must be three numbers, metres") from None
+        if not np.isfinite(v).all() or np.linalg.norm(v) > 1.0:
+            raise PlacementError("pre_place", "must be finite and at most 1 m long")
+        return to_camera[:3, :3] @ v
+    t = move[:3, 3]
+    n = float(np.linalg.norm(t))
+    return np.zeros(3) if n < 1e-9 else -t / n * PRE_PLACE_M
