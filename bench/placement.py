@@ -40,6 +40,7 @@ from warpgrasp.placement_simulation import PlacementSimulator, PlaceTrialConfig
 INSTANCES = 20  # held-out meshes per category, cycled over the trials (V-HACD is cached per mesh)
 UP = np.array([0.0, 0.0, 1.0])
 CLEAR_M = 0.005
+RENDERED_COLUMNS = ["task", "frames", "placed", "placed, clear", "failures", "s"]
 
 
 def _pose(rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -129,6 +130,59 @@ def run_task(task: str, trials: int, seed: int) -> dict[str, list]:
     return out
 
 
+def run_task_rendered(task: str, trials: int, seed: int) -> dict[str, list]:
+    """The same task from rendered RGB-D frames through the whole pipeline (Pipeline.place:
+    the clutter segmenter, naming of the two categories, the fits, the transfer, the
+    refinement): both objects stand upright at random yaws on a table, apart, seen from a
+    D435 at 640x480 (ray-cast, the sensor model on top); the child is teleported by the motion
+    the pipeline answers, in the world frame. A frame where the pipeline finds no child or
+    parent fails as "not found"."""
+    from warpgrasp import synthetic
+    from warpgrasp.pipelines.factory import build_pipeline, bundled_models
+    from warpgrasp.pipelines.placement import PlacementError
+    from warpgrasp.results import PlaceRequest
+    from warpgrasp.settings import Settings
+
+    child_cat, parent_cat = TASKS[task]
+    pipeline = build_pipeline(Settings(), bundled_models())
+    cfg = PlaceTrialConfig(max_tilt_deg=15.0 if child_cat == "bottle" else None)
+    sims: dict[tuple[int, int], PlacementSimulator] = {}
+    out: dict[str, list] = defaultdict(list)
+    for i in range(trials):
+        rng = np.random.default_rng([seed, sum(map(ord, task)), 2, i])
+        ci, pi = i % INSTANCES, (i * 7 + 3) % INSTANCES
+        meshes = {
+            child_cat: generate(child_cat, HELD_OUT_SEED_START + ci),
+            parent_cat: generate(parent_cat, HELD_OUT_SEED_START + pi),
+        }
+        if (ci, pi) not in sims:
+            sims[ci, pi] = PlacementSimulator(meshes[child_cat], meshes[parent_cat], cfg)
+        parent_obj, child_obj = synthetic.place_objects(
+            [parent_cat, child_cat], rng, area=0.35, make=lambda cat, _seed, m=meshes: m[cat].copy()
+        )
+        centre = (parent_obj.pose[:2, 3] + child_obj.pose[:2, 3]) / 2
+        camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
+        scene = synthetic.render(
+            [parent_obj, child_obj], synthetic.D435_640, camera, rng, method="raycast"
+        )
+        t0 = time.perf_counter()
+        try:
+            result = pipeline.place(scene.frame, PlaceRequest(child=child_cat, parent=parent_cat))
+        except PlacementError as exc:
+            out["rendered"].append((False, False, f"not found ({exc.field})"))
+            out["rendered/s"].append(time.perf_counter() - t0)
+            print(f"{task} rendered {i}: {exc}", flush=True)
+            continue
+        out["rendered/s"].append(time.perf_counter() - t0)
+        motion = camera @ result.motion.as_array() @ np.linalg.inv(camera)  # world frame
+        target = motion @ child_obj.pose
+        trial = sims[ci, pi].trial(parent_obj.pose, target)
+        overlap = _overlap_m(meshes[child_cat], target, meshes[parent_cat], parent_obj.pose)
+        out["rendered"].append((trial.success, trial.success and overlap <= CLEAR_M, trial.reason))
+        print(f"{task} rendered {i}: {out['rendered'][-1]}", flush=True)
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -136,10 +190,32 @@ def main() -> int:
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--rendered-trials", type=int, default=30, help="trials per task from rendered frames"
+    )
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
-    rows = []
+    rows, rendered_rows = [], []
     for task in args.tasks.split(","):
+        if args.rendered_trials > 0:
+            rend = run_task_rendered(task, args.rendered_trials, args.seed)
+            res = rend["rendered"]
+            cells = []
+            for col in (0, 1):
+                k, n = sum(r[col] for r in res), len(res)
+                lo, hi = wilson(k, n)
+                cells.append(f"{100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]")
+            fails = defaultdict(int)
+            for r in res:
+                if not r[0]:
+                    fails[r[2]] += 1
+            rendered_rows.append(
+                [task, len(res), *cells, ", ".join(f"{v} {k}" for k, v in sorted(fails.items())) or "-",
+                 f"{np.median(rend['rendered/s']):.1f}"]
+            )  # fmt: skip
+            print(table(RENDERED_COLUMNS, rendered_rows[-1:]), flush=True)
+        if args.trials <= 0:
+            continue
         out = run_task(task, args.trials, args.seed)
         for setting in ("upright", "tilted"):
             row: list[object] = [task, setting]
@@ -189,6 +265,16 @@ The original's figures (its own simulation, one demonstration, upright / tilted)
 86 / 83, bowl on mug 82 / 84, bottle in box 62 / 60.
 
 {table(["task", "child", "IW", "IW clear", "IW failures", "refined", "refined clear", "refined failures", "ms", "fit s"], rows)}
+
+Through the whole pipeline, from rendered frames (SYNTHETIC: our renderer and sensor model):
+both objects upright on a table at random yaws, apart, a D435 at 640x480 looking down at 50
+degrees from 0.9 m; `Pipeline.place` (the clutter segmenter, the two categories named, the fits,
+the transfer and refinement) answers the child's motion, and the child mesh is teleported by it.
+{args.rendered_trials} frames per task; "not found": the pipeline named no child or no parent in
+the frame; s: `Pipeline.place` per frame, median. The tilted child is not rendered (it would
+float above the table, where the table-based perception does not look).
+
+{table(RENDERED_COLUMNS, rendered_rows) if rendered_rows else "(not run)"}
 """
     if not args.no_write:
         write_section("placement", body)

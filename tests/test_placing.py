@@ -208,3 +208,28 @@ def test_the_placement_store_keeps_files_apart_from_grasp_demonstrations(
     with pytest.raises(PlaceDemonstrationError, match="letters, digits"):
         store.check_name("../up")
     assert store.delete("mine") and not store.delete("mine")
+
+
+def test_an_upright_transfer_keeps_the_demonstrated_attitude():
+    """kabsch_about finds the turn and the translation exactly where the target is the source
+    at the attitude turned about the axis; where the target is tilted as well (a parent's
+    fit bent), it still turns the source only about the axis, which a free Kabsch does not."""
+    from warpgrasp.models.grasping.kabsch import kabsch
+    from warpgrasp.models.placing.demonstration import kabsch_about
+
+    rng = np.random.default_rng(0)
+    source = rng.normal(scale=0.05, size=(60, 3))
+    attitude = axis_angle([1.0, 0.3, 0.0], 0.4)
+    up = np.array([0.0, 0.0, 1.0])
+    want = _pose(axis_angle(up, 1.1) @ attitude, [0.1, -0.2, 0.3])
+    target = source @ want[:3, :3].T + want[:3, 3]
+    assert np.abs(kabsch_about(source, target, attitude, up) - want).max() < 1e-9
+    tilt = axis_angle([0.0, 1.0, 0.0], np.deg2rad(20))
+    tilted = (target - want[:3, 3]) @ tilt.T + want[:3, 3]
+    kept = kabsch_about(source, tilted, attitude, up)[:3, :3]
+    free = kabsch(source, tilted)[:3, :3]
+
+    def tilt_deg(rot):  # the angle between where the attitude's vertical ends up and up
+        return np.degrees(np.arccos(np.clip((rot @ attitude.T @ up) @ up, -1, 1)))
+
+    assert tilt_deg(kept) < 1e-6 and tilt_deg(free) > 15

@@ -202,6 +202,34 @@ def record_placement(
     )
 
 
+def kabsch_about(
+    source: np.ndarray, target: np.ndarray, attitude: np.ndarray, axis: np.ndarray
+) -> np.ndarray:
+    """The rigid transform (4, 4) moving ``source`` (P, 3) closest to ``target`` (P, 3) in the
+    least-squares sense whose rotation is ``attitude`` (3, 3) turned about ``axis`` (3,):
+    one angle in closed form (maximise sum p . R a over the turn), then the translation.
+
+    Why: a placement under gravity rests at the demonstrated attitude (a bottle stands, a bowl
+    sits flat, a mug hangs with its body below). A free Kabsch fit tilts the child wherever the
+    parent's fit is warped: a bottle was put into rendered open boxes 16-24 degrees off upright
+    (the box's floor points bent by a fit from one side), and 9 of 10 tipped over; 1 of 10
+    with the attitude kept (bench/placement.py, rendered frames, SYNTHETIC)."""
+    u = axis / np.linalg.norm(axis)
+    src_c, tgt_c = source.mean(0), target.mean(0)
+    a = (source - src_c) @ attitude.T  # (P, 3) the source at the attitude, centred
+    p = target - tgt_c
+    along = a - np.outer(a @ u, u)
+    c = float(np.sum(p * along))
+    s = float(np.sum(p * np.cross(u, a)))
+    theta = float(np.arctan2(s, c))
+    k = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    turn = np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * (k @ k)  # Rodrigues
+    out = np.eye(4)
+    out[:3, :3] = turn @ attitude
+    out[:3, 3] = tgt_c - out[:3, :3] @ src_c
+    return out
+
+
 @dataclass
 class PlacementPrediction:
     pose: np.ndarray  # (4, 4) the child's target pose (child -> frame)
@@ -217,8 +245,12 @@ def transfer_placement(
     child_pose: np.ndarray,
     parent_completed: np.ndarray,
     parent_pose: np.ndarray,
+    upright: bool = False,
 ) -> PlacementPrediction:
-    """Where the new child goes on the new parent (both fitted, in one frame)."""
+    """Where the new child goes on the new parent (both fitted, in one frame). ``upright``
+    (a parent standing on the table, fitted upright): the child keeps the attitude the
+    demonstration gave it against the parent's vertical axis, and only its turn about that
+    axis and its position are fitted (:func:`kabsch_about`)."""
     if demo.child_neighbours.max() >= len(child_completed):
         raise PlaceDemonstrationError(
             f"placement demonstration {demo.name!r} indexes child point "
@@ -234,7 +266,12 @@ def transfer_placement(
         axis=1
     )  # (P, 3), child frame
     target = np.asarray(parent_completed, np.float64)[demo.parent_indices]  # (P, 3)
-    pose = kabsch(virtual, target)
+    if upright:
+        parent_rot = np.asarray(parent_pose, np.float64)[:3, :3]
+        attitude = parent_rot @ demo.child_in_parent[:3, :3]  # the demonstrated one, here
+        pose = kabsch_about(virtual, target, attitude, parent_rot[:, 2])
+    else:
+        pose = kabsch(virtual, target)
     moved = virtual @ pose[:3, :3].T + pose[:3, 3]
     residual = float(np.sqrt(np.mean(np.sum((moved - target) ** 2, axis=1))))
     pre = pose.copy()

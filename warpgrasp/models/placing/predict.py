@@ -58,7 +58,9 @@ def predict_placement(
     t0 = time.perf_counter()
     child_points = _aligned(child, demo.child_neighbours, child_observed)
     parent_points = _aligned(parent, demo.parent_indices, parent_observed)
-    pred = transfer_placement(demo, child_points, child.pose, parent_points, parent.pose)
+    pred = transfer_placement(
+        demo, child_points, child.pose, parent_points, parent.pose, parent.mode == "upright"
+    )
     seconds = time.perf_counter() - t0
     motion, pose, pre = pred.motion, pred.pose, pred.pre_place
     t1 = time.perf_counter()
