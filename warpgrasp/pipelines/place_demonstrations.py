@@ -106,6 +106,7 @@ def record_place_demonstration(
         again.child.fit.pose,
         again.parent.fit.completed,
         again.parent.fit.pose,
+        again.parent.fit.mode == "upright",  # as /v1/place predicts
     )
     # where the child in the frame would go, by the second fits, and where it was put
     predicted = c_fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]

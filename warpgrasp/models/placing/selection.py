@@ -58,7 +58,8 @@ def cross_prediction_errors(
         for i, source in enumerate(demos):
             if i == j:
                 continue
-            moved = transfer_placement(source, placed, pose, parent_pts, np.eye(4)).motion
+            # as /v1/place predicts for a parent standing upright
+            moved = transfer_placement(source, placed, pose, parent_pts, np.eye(4), True).motion
             after = placed @ moved[:3, :3].T + moved[:3, 3]
             errors[i, j] = surface_gap_m(after, placed)
     return np.nanmedian(errors, axis=1)
