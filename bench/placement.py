@@ -183,6 +183,21 @@ def run_task_rendered(task: str, trials: int, seed: int) -> dict[str, list]:
     return out
 
 
+def _rates(trials: list[tuple[bool, bool, str]]) -> list[str]:
+    """Cells for (placed, placed and clear, reason) trials: both rates with 95% Wilson
+    intervals, then the failures counted by reason."""
+    cells = []
+    for col in (0, 1):
+        k, n = sum(t[col] for t in trials), len(trials)
+        lo, hi = wilson(k, n)
+        cells.append(f"{100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]")
+    fails: dict[str, int] = defaultdict(int)
+    for t in trials:
+        if not t[0]:
+            fails[t[2]] += 1
+    return [*cells, ", ".join(f"{v} {k}" for k, v in sorted(fails.items())) or "-"]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -200,19 +215,9 @@ def main() -> int:
         if args.rendered_trials > 0:
             rend = run_task_rendered(task, args.rendered_trials, args.seed)
             res = rend["rendered"]
-            cells = []
-            for col in (0, 1):
-                k, n = sum(r[col] for r in res), len(res)
-                lo, hi = wilson(k, n)
-                cells.append(f"{100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]")
-            fails = defaultdict(int)
-            for r in res:
-                if not r[0]:
-                    fails[r[2]] += 1
             rendered_rows.append(
-                [task, len(res), *cells, ", ".join(f"{v} {k}" for k, v in sorted(fails.items())) or "-",
-                 f"{np.median(rend['rendered/s']):.1f}"]
-            )  # fmt: skip
+                [task, len(res), *_rates(res), f"{np.median(rend['rendered/s']):.1f}"]
+            )
             print(table(RENDERED_COLUMNS, rendered_rows[-1:]), flush=True)
         if args.trials <= 0:
             continue
@@ -220,16 +225,7 @@ def main() -> int:
         for setting in ("upright", "tilted"):
             row: list[object] = [task, setting]
             for method in ("transfer", "refined"):
-                res = out[f"{setting}/{method}"]
-                for col in (0, 1):
-                    k, n = sum(r[col] for r in res), len(res)
-                    lo, hi = wilson(k, n)
-                    row.append(f"{100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]")
-                fails = defaultdict(int)
-                for r in res:
-                    if not r[0]:
-                        fails[r[2]] += 1
-                row.append(", ".join(f"{v} {k}" for k, v in sorted(fails.items())) or "-")
+                row += _rates(out[f"{setting}/{method}"])
             row.append(
                 f"{np.median(out[f'{setting}/transfer/ms']):.1f} / {np.median(out[f'{setting}/refined/ms']):.0f}"
             )

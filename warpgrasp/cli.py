@@ -228,15 +228,25 @@ def cmd_place(args: argparse.Namespace) -> int:
     return 0
 
 
-def _place_demo_store(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    from .pipelines.place_demonstrations import placement_store
+def _demonstrations_dir(args: argparse.Namespace) -> Path:
+    """``--dir``, else the settings' demonstrations folder."""
     from .settings import Settings, SettingsError
 
     try:
-        folder = args.dir or Settings.from_env().demonstrations_dir
+        return Path(args.dir or Settings.from_env().demonstrations_dir)
     except SettingsError as exc:
         raise CLIError(str(exc)) from None
-    return placement_store(folder)
+
+
+def _remove(store, name: str, what: str) -> int:  # type: ignore[no-untyped-def]
+    """``demo rm`` and ``place-demo rm``: remove a file of ``store``, or say why not."""
+    try:
+        if not store.delete(name):
+            raise CLIError(f"no {what} named {name!r} in {store.folder}")
+    except ValueError as exc:  # the store's error for a name it cannot hold
+        raise CLIError(str(exc)) from None
+    print(f"removed {name}")
+    return 0
 
 
 def _numbers(text: str | None, count: int, option: str, kind: type) -> tuple | None:
@@ -254,9 +264,10 @@ def _numbers(text: str | None, count: int, option: str, kind: type) -> tuple | N
 
 def cmd_place_demo(args: argparse.Namespace) -> int:
     from .models.placing.demonstration import PlaceDemonstrationError
+    from .pipelines.place_demonstrations import placement_store
     from .pipelines.placement import bundled_placements
 
-    store = _place_demo_store(args)
+    store = placement_store(_demonstrations_dir(args))
     if args.place_demo_command == "list":
         for d in bundled_placements() + store.list():
             err = d.metadata.get("self_error_mm")
@@ -269,13 +280,7 @@ def cmd_place_demo(args: argparse.Namespace) -> int:
     if args.place_demo_command == "rm":
         if any(d.name == args.name for d in bundled_placements()):
             raise CLIError(f"{args.name!r} is a bundled placement demonstration")
-        try:
-            if not store.delete(args.name):
-                raise CLIError(f"no placement demonstration named {args.name!r} in {store.folder}")
-        except PlaceDemonstrationError as exc:
-            raise CLIError(str(exc)) from None
-        print(f"removed {args.name}")
-        return 0
+        return _remove(store, args.name, "placement demonstration")
     from .frames import FrameError, RGBDFrame, parse_pose
     from .pipelines.factory import load_pipeline
     from .pipelines.place_demonstrations import record_place_demonstration
@@ -325,13 +330,8 @@ def cmd_place_demo(args: argparse.Namespace) -> int:
 
 def _demo_store(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from .pipelines.demonstrations import DemonstrationStore
-    from .settings import Settings, SettingsError
 
-    try:
-        folder = args.dir or Settings.from_env().demonstrations_dir
-    except SettingsError as exc:
-        raise CLIError(str(exc)) from None
-    return DemonstrationStore(folder)
+    return DemonstrationStore(_demonstrations_dir(args))
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -346,13 +346,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             )
         return 0
     if args.demo_command == "rm":
-        try:
-            if not store.delete(args.name):
-                raise CLIError(f"no demonstration named {args.name!r} in {store.folder}")
-        except DemonstrationError as exc:
-            raise CLIError(str(exc)) from None
-        print(f"removed {args.name}")
-        return 0
+        return _remove(store, args.name, "demonstration")
     from .frames import FrameError, RGBDFrame, parse_pose
     from .pipelines.demonstrations import record_demonstration
 

@@ -153,6 +153,18 @@ async def _decode_frame(color: bytes, depth: bytes, camera: CameraIntrinsics) ->
     )
 
 
+async def _uploaded_frame(
+    color: UploadFile, depth: UploadFile, camera: str
+) -> RGBDFrame | JSONResponse:
+    """The frame of an upload's three form fields, or the 422 naming the one at fault."""
+    try:
+        return await _decode_frame(
+            await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
+        )
+    except FrameError as exc:
+        return _error(422, str(exc), exc.field.split(".")[0])
+
+
 def _finite(value: Any) -> Any:
     """``value`` with every non-finite float as None: JSON has no infinity or NaN, and a
     JSONResponse holding one fails (a demonstration file written before self_error_mm was
@@ -457,12 +469,10 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             return _error(
                 422, f"request{'.' + where if where else ''}: {err.get('msg')}", "request"
             )
-        try:
-            frame = await _decode_frame(
-                await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
-            )
-        except FrameError as exc:
-            return _error(422, str(exc), exc.field.split(".")[0])
+        upload = await _uploaded_frame(color, depth, camera)
+        if isinstance(upload, JSONResponse):
+            return upload
+        frame = upload
         state.sync_demonstrations()
         outcome = await _in_pool(state.pipeline.place, frame, req)
         if isinstance(outcome, Response):
@@ -586,12 +596,10 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             return _error(422, "pixel: must be [x, y]", "pixel")
         if frame_of_pose not in ("camera", "world"):
             return _error(422, "frame_of_pose: must be camera or world", "frame_of_pose")
-        try:
-            frame = await _decode_frame(
-                await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
-            )
-        except FrameError as exc:
-            return _error(422, str(exc), exc.field.split(".")[0])
+        upload = await _uploaded_frame(color, depth, camera)
+        if isinstance(upload, JSONResponse):
+            return upload
+        frame = upload
         if any(d.name == name for d in state.demos.list()):
             return _error(409, f"name: a demonstration {name!r} exists; DELETE it first", "name")
         if not state.admission.try_enter():
@@ -717,12 +725,10 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
             return _error(422, f"motion: not valid JSON ({exc})", "motion")
         if frame_of_pose not in ("camera", "world"):
             return _error(422, "frame_of_pose: must be camera or world", "frame_of_pose")
-        try:
-            frame = await _decode_frame(
-                await color.read(), await depth.read(), CameraIntrinsics.from_json(camera)
-            )
-        except FrameError as exc:
-            return _error(422, str(exc), exc.field.split(".")[0])
+        upload = await _uploaded_frame(color, depth, camera)
+        if isinstance(upload, JSONResponse):
+            return upload
+        frame = upload
         if any(d.name == name for d in state.pipeline.all_placements()):
             return _error(
                 409, f"name: a placement demonstration {name!r} exists; DELETE it first", "name"
