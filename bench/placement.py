@@ -11,7 +11,12 @@ of upright, and apart when flipped (no interpenetration). "clear at release" als
 real meshes to overlap by at most 5 mm where the child is let go (a robot cannot push one
 object 2 cm into another; Bullet's depenetration forgives it).
 
-    python bench/placement.py [--trials 100] [--tasks mug_on_tree,bowl_on_mug,bottle_in_box]
+The same tasks from rendered RGB-D frames through the whole pipeline (run_task_rendered), and,
+where ../shared/data is present, the tasks with a mug again with the REAL mug meshes of
+meshes/mugs_train as the mug (still our simulation, and our renderer for the frames).
+
+    python bench/placement.py [--trials 100] [--rendered-trials 30] [--no-real-mugs]
+                              [--tasks mug_on_tree,bowl_on_mug,bottle_in_box] [--no-write]
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.report import machine, table, wilson, write_section
+from bench.report import SHARED_DATA, machine, table, wilson, write_section
 from warpgrasp.models.placing.contact import Contact, Surface
 from warpgrasp.models.placing.predict import predict_placement
 from warpgrasp.models.shape.inference import fit_shape
@@ -40,7 +45,25 @@ from warpgrasp.placement_simulation import PlacementSimulator, PlaceTrialConfig
 INSTANCES = 20  # held-out meshes per category, cycled over the trials (V-HACD is cached per mesh)
 UP = np.array([0.0, 0.0, 1.0])
 CLEAR_M = 0.005
-RENDERED_COLUMNS = ["task", "frames", "placed", "placed, clear", "failures", "s"]
+REAL_MUGS = SHARED_DATA / "meshes" / "mugs_train"
+MUG_TASKS = ("mug_on_tree", "bowl_on_mug")  # the tasks a real mug mesh can stand in for
+RENDERED_COLUMNS = ["task", "meshes", "frames", "placed", "placed, clear", "failures", "s"]
+
+
+def real_mug_paths() -> list[Path]:
+    """The REAL mug meshes of ../shared/data/meshes/mugs_train (none without the shared data)."""
+    return sorted(REAL_MUGS.glob("*.stl"), key=lambda p: int(p.stem))
+
+
+def instance(category: str, k: int, real_mugs: bool = False) -> trimesh.Trimesh:
+    """Held-out instance ``k`` of a category: procedural, or with ``real_mugs`` one of the real
+    mug meshes for a mug (centred and at half height, as the procedural ones are)."""
+    if real_mugs and category == "mug":
+        paths = real_mug_paths()
+        mesh = trimesh.load(paths[k % len(paths)], force="mesh")
+        mesh.apply_translation(-mesh.bounds.mean(0))
+        return mesh
+    return generate(category, HELD_OUT_SEED_START + k)
 
 
 def _pose(rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -67,7 +90,7 @@ def _overlap_m(
     return Contact(c, p).penetration_m()
 
 
-def run_task(task: str, trials: int, seed: int) -> dict[str, list]:
+def run_task(task: str, trials: int, seed: int, real_mugs: bool = False) -> dict[str, list]:
     child_cat, parent_cat = TASKS[task]
     demo = next(d for d in load_bundled_placements() if d.name == task)
     child_model, parent_model = load_model(child_cat), load_model(parent_cat)
@@ -78,8 +101,8 @@ def run_task(task: str, trials: int, seed: int) -> dict[str, list]:
         for i in range(trials):
             rng = np.random.default_rng([seed, sum(map(ord, task)), setting == "tilted", i])
             ci, pi = i % INSTANCES, (i * 7 + 3) % INSTANCES
-            child = generate(child_cat, HELD_OUT_SEED_START + ci)
-            parent = generate(parent_cat, HELD_OUT_SEED_START + pi)
+            child = instance(child_cat, ci, real_mugs)
+            parent = instance(parent_cat, pi, real_mugs)
             if (ci, pi) not in sims:
                 sims[ci, pi] = PlacementSimulator(child, parent, cfg)
             parent_pose = _pose(
@@ -130,7 +153,9 @@ def run_task(task: str, trials: int, seed: int) -> dict[str, list]:
     return out
 
 
-def run_task_rendered(task: str, trials: int, seed: int) -> dict[str, list]:
+def run_task_rendered(
+    task: str, trials: int, seed: int, real_mugs: bool = False
+) -> dict[str, list]:
     """The same task from rendered RGB-D frames through the whole pipeline (Pipeline.place:
     the clutter segmenter, naming of the two categories, the fits, the transfer, the
     refinement): both objects stand upright at random yaws on a table, apart, seen from a
@@ -152,8 +177,8 @@ def run_task_rendered(task: str, trials: int, seed: int) -> dict[str, list]:
         rng = np.random.default_rng([seed, sum(map(ord, task)), 2, i])
         ci, pi = i % INSTANCES, (i * 7 + 3) % INSTANCES
         meshes = {
-            child_cat: generate(child_cat, HELD_OUT_SEED_START + ci),
-            parent_cat: generate(parent_cat, HELD_OUT_SEED_START + pi),
+            child_cat: instance(child_cat, ci, real_mugs),
+            parent_cat: instance(parent_cat, pi, real_mugs),
         }
         if (ci, pi) not in sims:
             sims[ci, pi] = PlacementSimulator(meshes[child_cat], meshes[parent_cat], cfg)
@@ -198,6 +223,12 @@ def _rates(trials: list[tuple[bool, bool, str]]) -> list[str]:
     return [*cells, ", ".join(f"{v} {k}" for k, v in sorted(fails.items())) or "-"]
 
 
+CLEAN_COLUMNS = [
+    "task", "meshes", "child", "IW", "IW clear", "IW failures", "refined", "refined clear",
+    "refined failures", "ms", "fit s",
+]  # fmt: skip
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -208,67 +239,60 @@ def main() -> int:
     parser.add_argument(
         "--rendered-trials", type=int, default=30, help="trials per task from rendered frames"
     )
+    parser.add_argument(
+        "--no-real-mugs", action="store_true", help="skip the rows with the real mug meshes"
+    )
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     rows, rendered_rows = [], []
-    for task in args.tasks.split(","):
-        if args.rendered_trials > 0:
-            rend = run_task_rendered(task, args.rendered_trials, args.seed)
-            res = rend["rendered"]
-            rendered_rows.append(
-                [task, len(res), *_rates(res), f"{np.median(rend['rendered/s']):.1f}"]
-            )
-            print(table(RENDERED_COLUMNS, rendered_rows[-1:]), flush=True)
-        if args.trials <= 0:
-            continue
-        out = run_task(task, args.trials, args.seed)
-        for setting in ("upright", "tilted"):
-            row: list[object] = [task, setting]
-            for method in ("transfer", "refined"):
-                row += _rates(out[f"{setting}/{method}"])
-            row.append(
-                f"{np.median(out[f'{setting}/transfer/ms']):.1f} / {np.median(out[f'{setting}/refined/ms']):.0f}"
-            )
-            row.append(f"{np.median(out[f'{setting}/fit_s']):.2f}")
-            rows.append(row)
-            print(
-                table(
-                    [
-                        "task",
-                        "child",
-                        "IW",
-                        "IW clear",
-                        "IW failures",
-                        "refined",
-                        "refined clear",
-                        "refined failures",
-                        "ms",
-                        "fit s",
-                    ],
-                    [row],
-                ),
-                flush=True,
-            )
+    mesh_sets = [("procedural", False)]
+    if real_mug_paths() and not args.no_real_mugs:
+        mesh_sets.append(("REAL mugs", True))
+    for meshes, real in mesh_sets:
+        for task in args.tasks.split(","):
+            if real and task not in MUG_TASKS:
+                continue
+            if args.rendered_trials > 0:
+                rend = run_task_rendered(task, args.rendered_trials, args.seed, real)
+                res = rend["rendered"]
+                rendered_rows.append(
+                    [task, meshes, len(res), *_rates(res), f"{np.median(rend['rendered/s']):.1f}"]
+                )
+                print(table(RENDERED_COLUMNS, rendered_rows[-1:]), flush=True)
+            if args.trials <= 0:
+                continue
+            out = run_task(task, args.trials, args.seed, real)
+            for setting in ("upright", "tilted"):
+                row: list[object] = [task, meshes, setting]
+                for method in ("transfer", "refined"):
+                    row += _rates(out[f"{setting}/{method}"])
+                ms = f"{np.median(out[f'{setting}/transfer/ms']):.1f} / "
+                row.append(ms + f"{np.median(out[f'{setting}/refined/ms']):.0f}")
+                row.append(f"{np.median(out[f'{setting}/fit_s']):.2f}")
+                rows.append(row)
+                print(table(CLEAN_COLUMNS, [row]), flush=True)
     body = f"""## Placement (SYNTHETIC, pybullet): `bench/placement.py`
 
-{machine()}. Held-out procedural instances ({INSTANCES} of each category, seeds from the held-out
-range), clean full clouds (2,000 points, 1 mm noise), one bundled demonstration per task,
-{args.trials} trials per task and child setting, seed {args.seed}. "IW" is the transfer alone
-(as the original), "refined" adds the overlap refinement; "clear" also needs the real meshes to
-overlap by at most {CLEAR_M * 1000:.0f} mm at release. Rates with 95% Wilson intervals; ms: placement
+{machine()}. Held-out instances: procedural ({INSTANCES} of each category, seeds from the held-out
+range), and for the tasks with a mug the REAL mug meshes of ../shared/data/meshes/mugs_train in
+its place (20 scanned mugs the bundled model never saw; the other object procedural). Clean
+full clouds (2,000 points, 1 mm noise), one bundled demonstration per task, {args.trials} trials
+per task, mesh set and child setting, seed {args.seed}. "IW" is the transfer alone (as the
+original), "refined" adds the overlap refinement; "clear" also needs the real meshes to overlap
+by at most {CLEAR_M * 1000:.0f} mm at release. Rates with 95% Wilson intervals; ms: placement
 prediction after the fits, median (transfer / transfer + refinement); fit s: both fits, median.
 The original's figures (its own simulation, one demonstration, upright / tilted): mug on tree
 86 / 83, bowl on mug 82 / 84, bottle in box 62 / 60.
 
-{table(["task", "child", "IW", "IW clear", "IW failures", "refined", "refined clear", "refined failures", "ms", "fit s"], rows)}
+{table(CLEAN_COLUMNS, rows) if rows else "(not run)"}
 
 Through the whole pipeline, from rendered frames (SYNTHETIC: our renderer and sensor model):
 both objects upright on a table at random yaws, apart, a D435 at 640x480 looking down at 50
 degrees from 0.9 m; `Pipeline.place` (the clutter segmenter, the two categories named, the fits,
 the transfer and refinement) answers the child's motion, and the child mesh is teleported by it.
-{args.rendered_trials} frames per task; "not found": the pipeline named no child or no parent in
-the frame; s: `Pipeline.place` per frame, median. The tilted child is not rendered (it would
-float above the table, where the table-based perception does not look).
+{args.rendered_trials} frames per task and mesh set; "not found": the pipeline named no child or
+no parent in the frame; s: `Pipeline.place` per frame, median. The tilted child is not rendered
+(it would float above the table, where the table-based perception does not look).
 
 {table(RENDERED_COLUMNS, rendered_rows) if rendered_rows else "(not run)"}
 """

@@ -7,15 +7,18 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
 from warpgrasp.clients import Client, WarpgraspError
+from warpgrasp.frames import encode_png
 from warpgrasp.synthetic import tabletop_scene
 
 from .live_server import live_server
@@ -62,6 +65,22 @@ def test_place_a_bowl_on_a_mug_through_the_server(bowl_and_mug):
         )
         assert np.allclose(lift, [0, 0, 0.06], atol=0.005)
         assert 0 < result.score <= 1 and result.penetration_m < 0.003
+        # the same placement as the service's page
+        form = {
+            "color": ("color.png", encode_png(scene.frame.color), "image/png"),
+            "depth": ("depth.png", encode_png(scene.frame.depth), "image/png"),
+        }
+        data = {
+            "camera": json.dumps(scene.frame.camera.to_json()),
+            "request": json.dumps({"child": "bowl", "parent": "mug"}),
+        }
+        page = httpx.post(f"{url}/viewer/place", files=form, data=data, timeout=120)
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert "bowl at the placement" in page.text and "gripper at the placement" in page.text
+        assert re.findall(r'<script src="([^"]*)"', page.text) == ["/viewer/plotly.min.js"]
+        data["request"] = json.dumps({"child": "bowl", "parent": "mug_tree"})
+        bad = httpx.post(f"{url}/viewer/place", files=form, data=data, timeout=120)
+        assert bad.status_code == 422 and bad.json()["field"] == "parent", bad.text
         for request, field in [
             ({"child": "bowl", "parent": "mug_tree"}, "parent"),  # no tree in the frame
             ({"child": "giraffe", "parent": "mug"}, "child"),
@@ -79,18 +98,32 @@ def test_place_from_the_command_line(tmp_path, bowl_and_mug):
     scene = bowl_and_mug
     frame_dir = scene.frame.save(tmp_path / "frame")
     out = tmp_path / "place.json"
+    page = tmp_path / "place.html"
     run = subprocess.run(
-        [EXE, "place", str(frame_dir), "--child", "bowl", "--parent", "mug", "--json", str(out)],
+        [EXE, "place", str(frame_dir), "--child", "bowl", "--parent", "mug", "--json", str(out),
+         "--html", str(page)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
+    html = page.read_text()
+    traces = json.loads(html.split("const traces = ", 1)[1].split(";\n", 1)[0])
+    names = [t["name"] for t in traces]
+    assert "observed cloud" in names and any(n.endswith("bowl at the placement") for n in names)
+    assert "gripper at the placement" in names and "gripper before it (pre-place)" in names
+    assert "placement in frame" in html and "by bowl_on_mug" in html and "Plotly" in html
     assert (
         "bowl 0 on mug 1 by bowl_on_mug" in run.stdout
         or "bowl 1 on mug 0 by bowl_on_mug" in run.stdout
     )
     from warpgrasp.results import PlaceResult
 
-    _check_on_the_rim(scene, PlaceResult.model_validate(json.loads(out.read_text())))
+    result = PlaceResult.model_validate(json.loads(out.read_text()))
+    _check_on_the_rim(scene, result)
+    placed = next(t for t in traces if t["name"].endswith("bowl at the placement"))
+    moved = result.child.mesh_trimesh()
+    moved.apply_transform(result.motion.as_array())  # the page draws the bowl where it goes
+    drawn = np.column_stack([placed["x"], placed["y"], placed["z"]])
+    assert np.abs(drawn.mean(0) - moved.vertices.mean(0)).max() < 1e-3
     bad = subprocess.run(
         [EXE, "place", str(frame_dir), "--child", "mug", "--parent", "mug_tree"],
         capture_output=True, text=True, timeout=300,

@@ -215,6 +215,13 @@ def cmd_place(args: argparse.Namespace) -> int:
     except PlacementError as exc:
         raise CLIError(f"--{exc.field.replace('_', '-')}: {str(exc).split(': ', 1)[1]}") from None
     text = result.model_dump_json(indent=1)
+    if args.html:
+        from .viewer import render_place_html
+
+        Path(args.html).write_text(
+            render_place_html(frame, result, gripper=pipeline.grasps.gripper)
+        )
+        print(f"wrote {args.html}", file=sys.stderr)
     if args.json:
         Path(args.json).write_text(text + "\n")
         grasp = result.grasp.source if result.grasp else f"no grasp ({result.no_grasp_reason})"
@@ -745,6 +752,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--demonstration", help="a placement demonstration by name")
     pl.add_argument("--no-refine", action="store_true", help="the transfer alone, no overlap fix")
     pl.add_argument("--json", help="write the result here (else print it)")
+    pl.add_argument(
+        "--html", help="also write the placement as a page: both objects, where the child goes, "
+        "the gripper at the placement"
+    )  # fmt: skip
     pl.set_defaults(func=cmd_place)
 
     f = sub.add_parser(

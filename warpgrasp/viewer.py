@@ -20,7 +20,7 @@ from PIL import Image, ImageDraw
 from .frames import RGBDFrame
 from .models.grasping.gripper import ROBOTIQ_2F85, Gripper, box_corners
 from .pipelines.clouds import backproject
-from .results import ObjectResult, PredictResult
+from .results import ObjectResult, PlaceResult, PredictResult
 
 PALETTE = [
     (230, 25, 75),
@@ -35,6 +35,7 @@ PALETTE = [
     (0, 128, 128),
 ]
 PLOTLY_JS_NAME = "plotly.min.js"
+PLACED_COLOUR = "rgb(40,170,60)"  # the child where it goes, and the gripper there
 # Triangles of a box from box_corners' order (x, y, z bits of the corner index).
 _BOX_FACES = np.array(
     [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6],
@@ -137,14 +138,11 @@ def _gripper_trace(
     pose: np.ndarray, width: float, gripper: Gripper, colour: str, obj: ObjectResult, rank: int
 ) -> dict[str, Any]:
     """The gripper's palm and fingers at ``pose`` as one mesh3d (three boxes)."""
-    verts, faces = [], []
-    for n, box in enumerate(gripper.boxes(width).values()):
-        verts.append(box_corners(pose, box))  # (8, 3)
-        faces.append(_BOX_FACES + 8 * n)
+    verts, faces = _gripper_boxes(pose, width, gripper)
     return _mesh3d(
         f"{obj.id} grasp {rank + 1}",
-        np.concatenate(verts),
-        np.concatenate(faces),
+        verts,
+        faces,
         color=colour,
         opacity=0.9 if rank == 0 else 0.35,
         showlegend=rank == 0,
@@ -152,6 +150,16 @@ def _gripper_trace(
         hovertext=f"{obj.id} {obj.label} grasp {rank + 1}: width "
         f"{width * 1000:.0f} mm, score {obj.grasps[rank].score:.2f}",
     )
+
+
+def _gripper_boxes(
+    pose: np.ndarray, width: float, gripper: Gripper
+) -> tuple[np.ndarray, np.ndarray]:
+    """The corners (8B, 3) and triangles (12B, 3) of the gripper's B boxes at ``pose``."""
+    boxes = list(gripper.boxes(width).values())
+    verts = np.concatenate([box_corners(pose, box) for box in boxes])
+    faces = np.concatenate([_BOX_FACES + 8 * n for n in range(len(boxes))])
+    return verts, faces
 
 
 def _mesh3d(name: str, v: np.ndarray, f: np.ndarray, **style: Any) -> dict[str, Any]:
@@ -258,10 +266,15 @@ def render_html(
     plotly_js: str | None = None,
     gripper: Gripper = ROBOTIQ_2F85,
     meshes: Sequence[Any] | None = None,
+    title: str | None = None,
+    summary: str | None = None,
+    extra_traces: Sequence[dict[str, Any]] = (),
 ) -> str:
     """One page. ``plotly_js``: None inlines plotly (a single ~5 MB file that works anywhere);
     a relative path (e.g. ``../plotly.min.js``) references a copy written with
-    ``write_plotly_js`` (a replay's many pages share one)."""
+    ``write_plotly_js`` (a replay's many pages share one). ``title``, ``summary`` and
+    ``extra_traces`` (plotly trace dicts, camera frame) replace or add to what the page says
+    and draws (the placement view's)."""
     if plotly_js is None:
         from plotly.offline import get_plotlyjs
 
@@ -282,17 +295,85 @@ def render_html(
         for o in result.objects
     )
     total = result.timings_ms.get("total_ms")
-    summary = f"{len(result.objects)} objects" + (
-        f", {total / 1000:.2f} s" if total is not None else ""
-    )
+    if summary is None:
+        summary = f"{len(result.objects)} objects" + (
+            f", {total / 1000:.2f} s" if total is not None else ""
+        )
+    traces = scene_traces(frame, result, gripper, meshes=meshes) + list(extra_traces)
     return _PAGE.format(
-        title=html.escape(f"frame {result.frame_id}"),
+        title=html.escape(title or f"frame {result.frame_id}"),
         script=script,
         summary=html.escape(summary),
         image=_png_data_uri(overlay_image(frame, result)),
         rows=rows,
-        traces=json.dumps(scene_traces(frame, result, gripper, meshes=meshes)),
+        traces=json.dumps(traces),
     )
+
+
+def render_place_html(
+    frame: RGBDFrame,
+    result: PlaceResult,
+    plotly_js: str | None = None,
+    gripper: Gripper = ROBOTIQ_2F85,
+) -> str:
+    """The placement as one page: the frame's image with the child's and the parent's masks,
+    and in 3D the observed cloud, both fitted meshes where they are, the child's mesh where it
+    goes (green), and the gripper at its pick grasp, at the place pose (green) and at the
+    pre-place pose (faint)."""
+    child = result.child.model_copy(update={"grasps": [result.grasp] if result.grasp else []})
+    shown = PredictResult(
+        frame_id=result.frame_id, timings_ms=result.timings_ms, objects=[child, result.parent]
+    )
+    extra: list[dict[str, Any]] = []
+    mesh = _result_mesh(result.child)
+    if mesh is not None and len(mesh.faces):
+        motion = result.motion.as_array()
+        v = np.asarray(mesh.vertices) @ motion[:3, :3].T + motion[:3, 3]
+        extra.append(
+            _mesh3d(
+                f"{result.child.id} {result.child.label} at the placement",
+                v,
+                np.asarray(mesh.faces),
+                color=PLACED_COLOUR,
+                opacity=0.8,
+                showlegend=True,
+            )
+        )
+    if result.grasp is not None and result.place_pose is not None:
+        for name, pose, opacity in (
+            ("gripper at the placement", result.place_pose, 0.9),
+            ("gripper before it (pre-place)", result.pre_place_pose, 0.3),
+        ):
+            if pose is None:
+                continue
+            extra.append(
+                _gripper_mesh(pose.as_array(), result.grasp.width_m, gripper, name, opacity)
+            )
+    grasp = (
+        f"grasp from {result.grasp.source}"
+        if result.grasp
+        else f"no grasp: {result.no_grasp_reason}"
+    )
+    summary = (
+        f"{result.child.label} {result.child.id} on {result.parent.label} {result.parent.id} by "
+        f"{result.demonstration}: score {result.score:.2f}, residual "
+        f"{result.residual_m * 1000:.1f} mm, refined {result.refined_m * 1000:.1f} mm, {grasp}"
+    )
+    return render_html(
+        frame, shown, plotly_js, gripper, title=f"placement in frame {result.frame_id}",
+        summary=summary, extra_traces=extra,
+    )  # fmt: skip
+
+
+def _gripper_mesh(
+    pose: np.ndarray, width: float, gripper: Gripper, name: str, opacity: float
+) -> dict[str, Any]:
+    """The gripper's palm and fingers at ``pose`` as one mesh3d, in the placement's colour."""
+    verts, faces = _gripper_boxes(pose, width, gripper)
+    return _mesh3d(
+        name, verts, faces, color=PLACED_COLOUR,
+        opacity=opacity, showlegend=True, flatshading=True,
+    )  # fmt: skip
 
 
 def write_plotly_js(folder: str | Path) -> Path:

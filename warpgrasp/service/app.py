@@ -459,6 +459,15 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
     ) -> Response:
         """Where the child goes on the parent in one RGB-D frame, with the gripper's pick,
         place and pre-place poses (interaction warping of a placement demonstration)."""
+        outcome = await _run_place(color, depth, camera, request)
+        if isinstance(outcome, Response):
+            return outcome
+        return Response(outcome[1].model_dump_json(), media_type="application/json")
+
+    async def _run_place(
+        color: UploadFile, depth: UploadFile, camera: str, request: str
+    ) -> Response | tuple[RGBDFrame, PlaceResult]:
+        """Validate, admit, run in the pool: the frame and its placement, or the error."""
         if not state.ready or state.pipeline is None or state.pool is None:
             return _loading()
         try:
@@ -472,12 +481,34 @@ def create_app(settings: Settings | None = None, build: PipelineBuilder | None =
         upload = await _uploaded_frame(color, depth, camera)
         if isinstance(upload, JSONResponse):
             return upload
-        frame = upload
         state.sync_demonstrations()
-        outcome = await _in_pool(state.pipeline.place, frame, req)
+        outcome = await _in_pool(state.pipeline.place, upload, req)
         if isinstance(outcome, Response):
             return outcome
-        return Response(outcome.model_dump_json(), media_type="application/json")
+        return upload, outcome
+
+    @app.post("/viewer/place", tags=["viewer"], response_class=HTMLResponse)
+    async def viewer_place(
+        color: ColorUpload,
+        depth: DepthUpload,
+        camera: CameraText,
+        request: Annotated[str, Form(description="JSON, as for /v1/place")],
+    ) -> Response:
+        """A placement as the HTML view: both objects, the child where it goes, the gripper
+        at its grasp, place and pre-place poses."""
+        from ..viewer import render_place_html
+
+        outcome = await _run_place(color, depth, camera, request)
+        if isinstance(outcome, Response):
+            return outcome
+        frame, result = outcome
+        page = await asyncio.get_running_loop().run_in_executor(
+            None,
+            lambda: render_place_html(
+                frame, result, "/viewer/plotly.min.js", gripper=state.pipeline.grasps.gripper
+            ),
+        )
+        return HTMLResponse(page)
 
     @app.get("/viewer", tags=["viewer"], response_class=HTMLResponse)
     def viewer_form() -> HTMLResponse:
