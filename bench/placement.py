@@ -182,9 +182,14 @@ def run_task_rendered(
         }
         if (ci, pi) not in sims:
             sims[ci, pi] = PlacementSimulator(meshes[child_cat], meshes[parent_cat], cfg)
-        parent_obj, child_obj = synthetic.place_objects(
-            [parent_cat, child_cat], rng, area=0.35, make=lambda cat, _seed, m=meshes: m[cat].copy()
-        )
+        try:
+            parent_obj, child_obj = synthetic.place_objects(
+                [parent_cat, child_cat], rng, area=0.35, make=lambda c, _s, m=meshes: m[c].copy()
+            )
+        except RuntimeError:  # two large objects (a real mug and a wide bowl): a wider table
+            parent_obj, child_obj = synthetic.place_objects(
+                [parent_cat, child_cat], rng, area=0.6, make=lambda c, _s, m=meshes: m[c].copy()
+            )
         centre = (parent_obj.pose[:2, 3] + child_obj.pose[:2, 3]) / 2
         camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
         scene = synthetic.render(

@@ -18,7 +18,7 @@ ORDER = [
     "grasp_transfer.py",
     "grasp_success.py",
     "grasp_success.py --meshes household",
-    "placement.py",
+    "placement.py --trials 30",  # 15 min with the rendered frames and the real mugs; 100: --trials 100
     "service.py",
     "ray_scaling.py",
     "mutation.py",  # last: it reruns the fast tier's tests of each mutant (about 6 min)

@@ -174,7 +174,7 @@ def test_a_placement_demonstrated_on_one_frame_transfers_to_other_instances(tmp_
             "mug",
             "user",
         )
-        assert recorded["self_error_mm"] < 10  # measured 2.2 mm
+        assert recorded["self_error_mm"] < 5 and "warning" not in recorded  # measured 2.2 mm
         names = {d["name"]: d["source"] for d in client.place_demonstrations()}
         assert names["mine"] == "user" and names["bowl_on_mug"] == "bundled"
         scene = tabletop_scene(["bowl", "mug"], seed=3)
@@ -230,3 +230,47 @@ def test_a_placement_demonstration_from_the_command_line(tmp_path):
     assert cli("place-demo", "rm", "bowl_on_mug").returncode == 2  # bundled
     assert cli("place-demo", "rm", "cli_bowl").returncode == 0
     assert not (tmp_path / "demos" / "placements" / "cli_bowl.npz").exists()
+
+
+def _bowl_set_on_mug(seed: int):
+    """A rendered frame of a bowl already resting centred on a mug's rim."""
+    from warpgrasp import synthetic
+
+    rng = np.random.default_rng(seed)
+    bowl, mug = synthetic.place_objects(["bowl", "mug"], rng)
+    centre, top = _rim(mug.mesh)
+    lift = np.eye(4)
+    lift[:3, 3] = [*(centre - bowl.mesh.bounds.mean(0)[:2]), top - bowl.mesh.bounds[0, 2]]
+    bowl.mesh.apply_transform(lift)
+    bowl.pose = lift @ bowl.pose
+    camera = synthetic.orbit_camera(centre, 0.75, 55.0, rng.uniform(0, 2 * np.pi))
+    return synthetic.render([bowl, mug], synthetic.D435_640, camera, rng)
+
+
+def test_a_placement_recorded_from_a_frame_of_the_placement_itself():
+    """No motion: the frame shows the bowl on the mug. Placing on that frame again moves the
+    bowl little (measured 6.5 mm, mostly the refinement lifting it out of the fitted mug). The
+    bowl hides the mug's top, so the mug is fitted poorly and the recording says so: its
+    self-error (11.3 mm) is over the warning threshold (a bowl recorded this way was put 65 mm
+    low on another mug; recorded from the frame before with its motion, 2.2 mm and on the
+    rim: the tests above)."""
+    from warpgrasp.pipelines.factory import build_pipeline, bundled_models
+    from warpgrasp.pipelines.place_demonstrations import (
+        SELF_ERROR_WARN_MM,
+        record_place_demonstration,
+    )
+    from warpgrasp.results import PlaceRequest
+    from warpgrasp.settings import Settings
+
+    pipeline = build_pipeline(Settings(), bundled_models())
+    placed = _bowl_set_on_mug(2)
+    demo = record_place_demonstration(pipeline, placed.frame, "bowl", "mug", "as_shown")
+    assert demo.metadata["placed_in_frame"] and demo.num_points == 100
+    pipeline.set_user_placements([demo])
+    request = PlaceRequest(child="bowl", parent="mug", demonstration="as_shown")
+    again = pipeline.place(placed.frame, request)
+    bowl = again.child.mesh_trimesh()
+    moved = bowl.vertices @ again.motion.as_array()[:3, :3].T + again.motion.as_array()[:3, 3]
+    shift = np.linalg.norm(moved - bowl.vertices, axis=1).mean()
+    assert shift < 0.015
+    assert demo.metadata["self_error_mm"] > SELF_ERROR_WARN_MM and "warning" in demo.metadata

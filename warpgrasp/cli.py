@@ -332,6 +332,8 @@ def cmd_place_demo(args: argparse.Namespace) -> int:
         f"wrote {path}: {demo.child} on {demo.parent}, {demo.num_points} points, "
         f"self-error {demo.metadata['self_error_mm']} mm"
     )
+    if "warning" in demo.metadata:
+        print(f"warning: {demo.metadata['warning']}", file=sys.stderr)
     return 0
 
 

@@ -25,6 +25,10 @@ from .placement import PlacementError, categories, fit_pair
 if TYPE_CHECKING:
     from .predict import Pipeline
 
+# a recording whose second fits predict it back worse than this is kept, with a warning:
+# measured 2.2 mm for a rendered bowl set on a mug by its motion, 11.3 mm for one recorded
+# from a frame of it resting there (the bowl hides the mug's top, and the mug is fitted badly)
+SELF_ERROR_WARN_MM = 5.0
 PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
 PLACEMENTS_FOLDER = "placements"  # under the grasp demonstrations' folder
 
@@ -123,6 +127,13 @@ def record_place_demonstration(
             "parent_fit_observed_mm": round(p_fit.observed_chamfer_m * 1000, 2),
         }
     )
+    if demo.metadata["self_error_mm"] > SELF_ERROR_WARN_MM:
+        demo.metadata["warning"] = (
+            f"a second fit of both objects puts the {child_cat} "
+            f"{demo.metadata['self_error_mm']:.1f} mm from this placement: the frame pins it "
+            "down poorly (one object hiding the other?); a recording from the frame before, "
+            "with the motion, is usually better"
+        )
     return demo
 
 
