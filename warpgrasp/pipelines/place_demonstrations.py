@@ -82,14 +82,14 @@ def record_place_demonstration(
     assert c_fit is not None and p_fit is not None
     if motion is None and pair.up is not None and pre_place_m is None:
         pre = pair.up * PRE_PLACE_M
-    placed = move @ c_fit.pose
+    wanted = c_fit.completed @ move[:3, :3].T + move[:3, 3]  # the child's fit, placed
     try:
         demo = record_placement(
             name,
             child_cat,
             parent_cat,
-            c_fit.completed @ move[:3, :3].T + move[:3, 3],
-            placed,
+            wanted,
+            move @ c_fit.pose,
             c_fit.scale,
             p_fit.completed,
             p_fit.pose,
@@ -100,21 +100,18 @@ def record_place_demonstration(
         )
     except PlaceDemonstrationError as exc:
         raise PlacementError("demonstration", str(exc)) from None
-    # the paper's check of a demonstration: predict it back from a second, independent fit of
-    # both objects; the error says how well the frame pins the placement down
+    # the paper's check of a demonstration: predict it back from a second, independent
+    # search for both objects (perception, naming and fits again, another seed; refitting the
+    # same clouds from the first names measured 2.7 mm where this gives 11.3 for a bowl hiding
+    # its mug's top: the independent search is what finds a frame that pins nothing down)
     again = fit_pair(pipeline, frame, child_cat, parent_cat, pair.child_id, pair.parent_id, seed=1)
     assert again.child.fit is not None and again.parent.fit is not None
     back = transfer_placement(
-        demo,
-        again.child.fit.completed,
-        again.child.fit.pose,
-        again.parent.fit.completed,
-        again.parent.fit.pose,
-        again.parent.fit.mode == "upright",  # as /v1/place predicts
-    )
-    # where the child in the frame would go, by the second fits, and where it was put
+        demo, again.child.fit.completed, again.child.fit.pose, again.parent.fit.completed,
+        again.parent.fit.pose, again.parent.fit.mode == "upright",  # as /v1/place predicts
+    )  # fmt: skip
+    # where the child in the frame would go, by the second fits, against where it was put
     predicted = c_fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]
-    wanted = c_fit.completed @ move[:3, :3].T + move[:3, 3]
     demo.metadata.update(
         {
             "source": "user",

@@ -14,10 +14,12 @@ import numpy as np
 
 from ..frames import RGBDFrame
 from ..models.grasping.collision import colliding_counts
+from ..models.grasping.demonstration import DemonstrationError
 from ..models.placing.demonstration import PlaceDemonstration
 from ..models.placing.predict import predict_placement
 from ..models.placing.selection import cross_prediction_errors
 from ..results import Grasp, PlaceRequest, PlaceResult, Pose
+from .demonstrations import pick_object
 from .shape import ShapedObject, ShapeStage, shaped_result
 
 if TYPE_CHECKING:
@@ -145,7 +147,10 @@ def fit_pair(
     t1 = time.perf_counter()
     for field, px in zip(("child", "parent"), pixels, strict=True):
         if px is not None:
-            at = _at_pixel([o.mask for o in seen.objects], px, field)
+            try:
+                at = pick_object([o.mask for o in seen.objects], None, px)
+            except DemonstrationError as exc:
+                raise PlacementError(f"{field}_pixel", str(exc)) from None
             child_id, parent_id = (at, parent_id) if field == "child" else (child_id, at)
     up = seen.plane.normal if seen.plane is not None else None
     offset = seen.plane.offset if seen.plane is not None else None
@@ -163,15 +168,6 @@ def fit_pair(
                 [replace(seen.objects[i], label=cat)], up, offset, seed=seed
             )[0]
     return FittedPair(shaped[ci], shaped[pi], ci, pi, up, offset, t1 - t0, time.perf_counter() - t1)
-
-
-def _at_pixel(masks: list[np.ndarray], pixel: tuple[int, int], field: str) -> int:
-    """The index of the object whose mask holds ``pixel`` (x, y)."""
-    x, y = pixel
-    for i, m in enumerate(masks):
-        if 0 <= y < m.shape[0] and 0 <= x < m.shape[1] and m[y, x]:
-            return i
-    raise PlacementError(f"{field}_pixel", f"no object at pixel ({x}, {y})")
 
 
 def place(

@@ -252,19 +252,9 @@ def convex_gain_m(
     )
 
 
-def _same_hue(
-    labels: np.ndarray,
-    color: np.ndarray,
-    core: np.ndarray,
-    boxes: list,
-    part: int,
-    whole: int,
-    config: MergeConfig,
-) -> bool:
-    """:func:`same_hue` of two regions' core pixels, each read in its own box."""
-    masks = [(labels[boxes[k - 1]] == k) & core[boxes[k - 1]] for k in (part, whole)]
-    colours = [color[boxes[k - 1]] for k in (part, whole)]
-    (ha, sa), (hb, sb) = hue(colours[0], masks[0]), hue(colours[1], masks[1])
+def _same_hue(a: tuple[float, float], b: tuple[float, float], config: MergeConfig) -> bool:
+    """Are two regions' :func:`hue` readings (hue, saturation) both colourful and of one hue?"""
+    (ha, sa), (hb, sb) = a, b
     gap = abs((ha - hb + 180.0) % 360.0 - 180.0)
     return bool(min(sa, sb) >= config.min_saturation and gap < config.cap_hue_deg)
 
@@ -301,13 +291,14 @@ def merge_parts(
         stands = np.bincount(labels.ravel(), weights=low.ravel(), minlength=len(areas))
         boxes = ndimage.find_objects(labels)
         involved = {k for pair in adj for k in pair}
-        outline, chroma, xy, hs = {}, {}, {}, {}
+        outline, chroma, hues, xy, hs = {}, {}, {}, {}, {}
         for k in involved:
             box = boxes[k - 1]
             region = labels[box] == k
             outline[k] = outline_length(region)
             m = region & core[box]
             chroma[k] = chromaticity(color[box], m)
+            hues[k] = hue(color[box], m)
             hk, pk = height[box][m], planar[box][m]
             ok = np.isfinite(hk)
             hs[k], xy[k] = hk[ok][::4], pk[ok][::4]  # every fourth pixel is plenty
@@ -335,11 +326,11 @@ def merge_parts(
                 or (
                     areas[part] <= config.cap_fraction * areas[whole]
                     and areas[part] <= config.cap_max_px * px2
-                    and convex_gain_m(xy, hs, part, whole) <= config.cap_concavity_m
                     and (
                         np.linalg.norm(chroma[part] - chroma[whole]) <= config.cap_colour_distance
-                        or _same_hue(labels, color, core, boxes, part, whole, config)
+                        or _same_hue(hues[part], hues[whole], config)
                     )
+                    and convex_gain_m(xy, hs, part, whole) <= config.cap_concavity_m
                 )
             ):
                 prio = 1.0 + border / 1e6
