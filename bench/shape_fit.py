@@ -8,6 +8,12 @@ completed shape and the full surface, and seconds per object. Models: our bundle
 paper's learned mug model (../shared/data/paper_models/mugs.npz, when present).
 
     python bench/shape_fit.py [--objects 3] [--modes so3,upright,hemisphere] [--no-paper]
+
+A second section, the issue's real-mug target (at most 4.5 mm median Chamfer in full SO(3)):
+all 20 real mugs, each seen once through a rendered 640x480 depth camera (a wall behind it, as
+a real camera sees a table or a room), fitted as the pipeline fits: with and without the
+frame's free space, our bundled model and the paper's model under our inference, and the
+paper's whole method (its model and its inference) on the first ``--paper-real`` of them.
 """
 
 from __future__ import annotations
@@ -25,12 +31,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.paper_method import paper_fit
 from bench.report import SHARED_DATA, chamfer_mm, machine, table, write_section
+from warpgrasp.frames import RGBDFrame
 from warpgrasp.models.shape import procedural
+from warpgrasp.models.shape.free_space import FreeSpace
 from warpgrasp.models.shape.inference import FitConfig, ShapeFitter
 from warpgrasp.models.shape.learning import sample_surface
 from warpgrasp.models.shape.model import load_shape_model
 from warpgrasp.models.shape.rotations import axis_angle, random_rotations
 from warpgrasp.models.zoo import load_model
+from warpgrasp.pipelines.clouds import free_space
+from warpgrasp.synthetic import D435_640, look_at
+
+REAL_MUGS = SHARED_DATA / "meshes" / "mugs_train"
+WALL_M = 1.2  # what the camera sees behind the mug: free space needs a measured background
 
 
 def held_out_mugs(count: int) -> list[tuple[str, trimesh.Trimesh]]:
@@ -66,6 +79,135 @@ def make_view(mesh: trimesh.Trimesh, mode: str, rng: np.random.Generator):
     return cloud, sample_surface(mesh, 10000, seed=0), np.array([0.0, 0.0, 1.0])
 
 
+def render_view(
+    mesh: trimesh.Trimesh, mode: str, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, FreeSpace]:
+    """(2,000-point cloud, full surface, up, free space), all in the camera's frame, of mesh in
+    a random pose (so3: any rotation; else a yaw) seen 0.6 m away from 20-70 deg above, through
+    a raycast 640x480 depth image with 1 mm noise and a wall behind the mug."""
+    import open3d as o3d
+
+    mesh = mesh.copy()
+    rot = (
+        random_rotations(1, rng)[0]
+        if mode == "so3"
+        else axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
+    )
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    mesh.apply_transform(pose)
+    el, az = rng.uniform(np.radians(20), np.radians(70)), rng.uniform(0, 2 * np.pi)
+    eye = 0.6 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    world_to_cam = np.linalg.inv(look_at(eye, np.zeros(3)))
+    mesh.apply_transform(world_to_cam)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
+    )
+    cam = D435_640
+    u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1)
+    rays = np.concatenate([np.zeros_like(d), d], -1).astype(np.float32)  # (H, W, 6)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # = depth: the rays' z is 1
+    hit = np.isfinite(t)
+    z = np.where(hit, t, WALL_M) + rng.normal(scale=0.001, size=t.shape)
+    frame = RGBDFrame(
+        np.zeros((cam.height, cam.width, 3), np.uint8), np.round(z * 1000).astype(np.uint16), cam
+    )
+    ys, xs = np.nonzero(hit)
+    zs = z[hit]
+    pts = np.column_stack(
+        [(xs + 0.5 - cam.cx) / cam.fx * zs, (ys + 0.5 - cam.cy) / cam.fy * zs, zs]
+    )
+    cloud = pts[rng.choice(len(pts), min(2000, len(pts)), replace=False)]
+    up = world_to_cam[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    return cloud, sample_surface(mesh, 10000, seed=0), up, free_space(frame, hit, pts)
+
+
+def real_mug_section(models: dict, paper_count: int, seed: int = 2023) -> str | None:
+    """Every real mug through a rendered depth camera (see the module), so3 and upright."""
+    paths = sorted(REAL_MUGS.glob("*.stl"), key=lambda p: int(p.stem))
+    if not paths:
+        print("real mugs: skipped (no ../shared/data/meshes/mugs_train)")
+        return None
+    meshes = []
+    for path in paths:
+        mesh = trimesh.load(path, force="mesh")
+        mesh.apply_translation(-mesh.bounds.mean(0))
+        meshes.append(mesh)
+    rows = []
+    for mode in ("so3", "upright"):
+        rng = np.random.default_rng(seed)
+        views = [render_view(mesh, mode, rng) for mesh in meshes]
+        for model_name, model in models.items():
+            fitter = ShapeFitter(model, FitConfig(mode=mode))  # type: ignore[arg-type]
+            fitter.fit(views[0][0], up=views[0][2])  # warm-up, not timed
+            for with_free in (True, False):
+                fits = [
+                    fitter.fit(cloud, up=up, free_space=fs if with_free else None)
+                    for cloud, _, up, fs in views
+                ]
+                c = [chamfer_mm(f.completed, v[1]) for f, v in zip(fits, views, strict=True)]
+                first = c[:paper_count]
+                print(
+                    f"real mugs {mode:<8} {model_name:<20} free space {with_free!s:<5} "
+                    f"median {np.median(c):.2f} mm: {np.round(c, 1).tolist()}",
+                    flush=True,
+                )
+                rows.append(
+                    [
+                        mode,
+                        "our inference, "
+                        + (
+                            "our bundled mug"
+                            if model_name.startswith("ours")
+                            else "the paper's model"
+                        ),
+                        "yes" if with_free else "no",
+                        len(c),
+                        f"{np.median(c):.2f}",
+                        f"{np.mean(c):.2f}",
+                        f"{sum(x <= 4.5 for x in c)}/{len(c)}",
+                        f"{np.median([f.seconds for f in fits]):.2f}",
+                        f"{np.median(first):.2f}" if first else "–",
+                    ]
+                )
+        paper_model = models.get("paper's mug model")
+        if paper_count and paper_model is not None:
+            runs = [
+                paper_fit(paper_model, cloud, mode=mode, up=up)
+                for cloud, _, up, _ in views[:paper_count]
+            ]
+            c = [chamfer_mm(r["completed"], v[1]) for r, v in zip(runs, views, strict=False)]
+            print(f"real mugs {mode:<8} paper's method: {np.round(c, 1).tolist()}", flush=True)
+            rows.append(
+                [
+                    mode,
+                    "paper's method (its model, its inference)",
+                    "no",
+                    len(c),
+                    f"{np.median(c):.2f}",
+                    f"{np.mean(c):.2f}",
+                    f"{sum(x <= 4.5 for x in c)}/{len(c)}",
+                    f"{np.median([r['seconds'] for r in runs]):.1f}",
+                    f"{np.median(c):.2f}",
+                ]
+            )
+    header = [
+        "mode",
+        "method",
+        "free space",
+        "mugs",
+        "Chamfer mm (median)",
+        "mean",
+        "at most 4.5 mm",
+        "s/object",
+        f"median on the first {paper_count}",
+    ]
+    return table(header, rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -80,13 +222,21 @@ def main() -> None:
         "runs on our bundled model only, which compares the two inferences on one model)",
     )
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/BENCHMARKS.md")
+    ap.add_argument(
+        "--paper-real",
+        type=int,
+        default=3,
+        help="real mugs the paper's whole method also fits, per mode (about 50 s each)",
+    )
+    ap.add_argument("--no-real", action="store_true", help="skip the real-mug section")
+    ap.add_argument("--real-only", action="store_true", help="only the real-mug section")
     args = ap.parse_args()
     torch.set_num_threads(min(2, torch.get_num_threads()))
     models = {"ours (bundled mug)": load_model("mug")}
     paper_path = SHARED_DATA / "paper_models" / "mugs.npz"
     if paper_path.exists():
         models["paper's mug model"] = load_shape_model(paper_path)
-    modes = args.modes.split(",")
+    modes = [] if args.real_only else args.modes.split(",")
     rows, raw = [], {}
     objects = held_out_mugs(args.objects)
     for mode in modes:
@@ -143,7 +293,7 @@ def main() -> None:
     ]
     text = table(header, rows)
     print(text)
-    if not args.no_write:
+    if modes and not args.no_write:
         write_section(
             "shape_fit",
             f"""## Shape fit: warp inference vs the paper's method (`bench/shape_fit.py`)
@@ -157,6 +307,31 @@ the full surface. Paper method: `bench/paper_method.py` (12 starts x 100 Adam st
 1,000-point subsample; its upright mode is yaw only). Both run in this process on the same clouds.
 
 {text}
+""",
+        )
+    if args.no_real:
+        return
+    real = real_mug_section(models, 0 if args.no_paper else args.paper_real)
+    if real is None:
+        return
+    print(real)
+    if not args.no_write:
+        write_section(
+            "shape_fit_real",
+            f"""## Shape completion of REAL mugs through a depth camera (`bench/shape_fit.py`)
+
+Machine: {machine()}.
+All 20 real mug meshes of `../shared/data/meshes/mugs_train` (none of them used to learn our
+bundled mug, which is learned from procedural mugs only; the paper's mug model is learned from
+ShapeNet mugs), each in one random pose (so3: any rotation; upright: a yaw) seen 0.6 m away from
+20-70 deg above through a raycast 640x480 depth image (1 mm noise, a wall 1.2 m behind), 2,000
+points of what it sees; seed 2023. "Free space": the frame's free space goes into the fit, as
+`POST /predict` does (a completed shape may not cover pixels where the camera saw the wall).
+Chamfer as above. Target (issue #18): at most 4.5 mm median in so3, under 1 s per object. The
+paper's whole method (its model and its 12 x 100-step inference) fits the first
+{args.paper_real} mugs of each mode; the last column gives every row's median on those.
+
+{real}
 """,
         )
 

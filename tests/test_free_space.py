@@ -98,3 +98,23 @@ def test_the_penalty_is_the_bilinear_pixel_distance_in_metres() -> None:
     want_m = want_px * z * 2.0 / (free.fx + free.fy)
     got_m = _penalty_mm(free, pts) / 1000.0
     np.testing.assert_allclose(got_m, want_m, rtol=1e-4, atol=1e-7)
+
+
+def test_the_shape_benchs_rendered_view_sees_the_mug_where_it_is_and_the_wall_past_it() -> None:
+    """bench/shape_fit's real-mug views: the cloud on the mug's surface, the whole mug inside
+    the pixels its free space allows, the same mug moved past its silhouette not, and ``up``
+    the mug's own axis in the camera's frame."""
+    from bench.shape_fit import render_view
+    from warpgrasp.models.shape.procedural import generate
+
+    mesh = generate("mug", 10_001)
+    cloud, full, up, free = render_view(mesh, "upright", np.random.default_rng(4))
+    near = np.linalg.norm(cloud[:, None, :] - full[None, ::3], axis=-1).min(1)
+    assert len(cloud) == 2000 and np.median(near) < 3.0e-3  # 1 mm noise, 3 mm sample spacing
+    assert np.percentile(_penalty_mm(free, full), 99) < 1.0
+    side = np.cross(up, full.mean(0) / np.linalg.norm(full.mean(0)))
+    side /= np.linalg.norm(side)
+    moved = full + (float(np.ptp(full @ side)) + 0.03) * side
+    assert np.percentile(_penalty_mm(free, moved), 5) > 15.0
+    assert abs(np.linalg.norm(up) - 1.0) < 1e-9
+    assert abs(float(np.ptp(full @ up)) - mesh.extents[2]) < 2e-3
