@@ -61,20 +61,27 @@ def held_out_mugs(count: int) -> list[tuple[str, trimesh.Trimesh]]:
     return out
 
 
+def random_attitude(mode: str, rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) rotation of a test pose: any rotation for so3, else a yaw about z."""
+    if mode == "so3":
+        return random_rotations(1, rng)[0]
+    return axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
+
+
+def towards_camera(rng: np.random.Generator) -> np.ndarray:
+    """Unit vector from the object to a camera 20-70 deg above the table, any azimuth."""
+    el, az = rng.uniform(np.radians(20), np.radians(70)), rng.uniform(0, 2 * np.pi)
+    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
 def make_view(mesh: trimesh.Trimesh, mode: str, rng: np.random.Generator):
     """(partial cloud, full surface, up) for one random pose of mesh."""
     mesh = mesh.copy()
-    rot = (
-        random_rotations(1, rng)[0]
-        if mode == "so3"
-        else axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
-    )
     pose = np.eye(4)
-    pose[:3, :3] = rot
+    pose[:3, :3] = random_attitude(mode, rng)
     pose[:3, 3] = rng.normal(scale=0.05, size=3)
     mesh.apply_transform(pose)
-    el, az = rng.uniform(np.radians(20), np.radians(70)), rng.uniform(0, 2 * np.pi)
-    view = -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    view = -towards_camera(rng)
     cloud = procedural.partial_view(mesh, 2000, rng, view_dir=view, noise_m=0.001)
     return cloud, sample_surface(mesh, 10000, seed=0), np.array([0.0, 0.0, 1.0])
 
@@ -88,16 +95,10 @@ def render_view(
     import open3d as o3d
 
     mesh = mesh.copy()
-    rot = (
-        random_rotations(1, rng)[0]
-        if mode == "so3"
-        else axis_angle([0, 0, 1], rng.uniform(0, 2 * np.pi))
-    )
     pose = np.eye(4)
-    pose[:3, :3] = rot
+    pose[:3, :3] = random_attitude(mode, rng)
     mesh.apply_transform(pose)
-    el, az = rng.uniform(np.radians(20), np.radians(70)), rng.uniform(0, 2 * np.pi)
-    eye = 0.6 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    eye = 0.6 * towards_camera(rng)
     world_to_cam = np.linalg.inv(look_at(eye, np.zeros(3)))
     mesh.apply_transform(world_to_cam)
     scene = o3d.t.geometry.RaycastingScene()
