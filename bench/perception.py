@@ -111,9 +111,11 @@ def main() -> None:
         f"""## Perception: the embedded default (`bench/perception.py`)
 
 Machine: {machine()}.
-Support plane by RANSAC, objects by DBSCAN above it, masks checked against image connectivity;
-each object's cloud then cleaned (flying pixels, DBSCAN, statistical outliers). Targets: 0.5 s at
-640x480, 1.0 s at 1280x720; every object on the table found, none split or merged.
+The clutter segmenter (`warpgrasp/pipelines/segmentation`: the support plane by RANSAC, depth
+steps and concave creases, proposals cut along them, parts merged, stacked objects split,
+verification against the table, occluded pieces joined, flat objects by colour), then each
+object's cloud cleaned (flying pixels, DBSCAN, statistical outliers). Targets (issue #17): 0.6 s
+at 640x480, 1.2 s at 1280x720; every object on the table found, none split or merged.
 
 {text}
 

@@ -252,7 +252,8 @@ class ShapeStage:
             size = observed_size(obj.points, up, plane_offset)
             cands = [c for c in dict.fromkeys(allowed) if self.plausible(c, size)]
             if self.naming.shape_cues and up is not None:
-                cands = [c for c in cands if c not in ruled_out_by_shape(obj, up, plane_offset)]
+                ruled_out = ruled_out_by_shape(obj, up, plane_offset)  # once: normals per call
+                cands = [c for c in cands if c not in ruled_out]
             if not cands:  # no category comes in its size: nothing explains it
                 result[i] = self._unknown(replace(obj, score=0.0), "unknown", up)
             shortlist += [(i, c) for c in cands]
