@@ -35,11 +35,11 @@ from warpgrasp.frames import RGBDFrame
 from warpgrasp.models.shape import procedural
 from warpgrasp.models.shape.free_space import FreeSpace
 from warpgrasp.models.shape.inference import FitConfig, ShapeFitter
-from warpgrasp.models.shape.learning import sample_surface
+from warpgrasp.models.shape.learning import load_meshes, sample_surface
 from warpgrasp.models.shape.model import load_shape_model
 from warpgrasp.models.shape.rotations import axis_angle, random_rotations
 from warpgrasp.models.zoo import load_model
-from warpgrasp.pipelines.clouds import free_space
+from warpgrasp.pipelines.clouds import backproject, free_space
 from warpgrasp.synthetic import D435_640, look_at
 
 REAL_MUGS = SHARED_DATA / "meshes" / "mugs_train"
@@ -107,7 +107,8 @@ def render_view(
         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
     )
     cam = D435_640
-    u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    # one ray per pixel, through the point the pipeline back-projects it from (clouds.backproject)
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1)
     rays = np.concatenate([np.zeros_like(d), d], -1).astype(np.float32)  # (H, W, 6)
     t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # = depth: the rays' z is 1
@@ -116,27 +117,37 @@ def render_view(
     frame = RGBDFrame(
         np.zeros((cam.height, cam.width, 3), np.uint8), np.round(z * 1000).astype(np.uint16), cam
     )
-    ys, xs = np.nonzero(hit)
-    zs = z[hit]
-    pts = np.column_stack(
-        [(xs + 0.5 - cam.cx) / cam.fx * zs, (ys + 0.5 - cam.cy) / cam.fy * zs, zs]
-    )
+    pts, _ = backproject(frame.depth_m, cam, hit)
     cloud = pts[rng.choice(len(pts), min(2000, len(pts)), replace=False)]
     up = world_to_cam[:3, :3] @ np.array([0.0, 0.0, 1.0])
     return cloud, sample_surface(mesh, 10000, seed=0), up, free_space(frame, hit, pts)
 
 
+def _real_row(
+    mode: str, method: str, free: bool, chamfers: list, seconds: str, first: list
+) -> list:
+    """One row of the real-mug table: Chamfer figures (mm) of every mug, and of the first few."""
+    return [
+        mode,
+        method,
+        "yes" if free else "no",
+        len(chamfers),
+        f"{np.median(chamfers):.2f}",
+        f"{np.mean(chamfers):.2f}",
+        f"{sum(x <= 4.5 for x in chamfers)}/{len(chamfers)}",
+        seconds,
+        f"{np.median(first):.2f}" if first else "–",
+    ]
+
+
 def real_mug_section(models: dict, paper_count: int, seed: int = 2023) -> str | None:
     """Every real mug through a rendered depth camera (see the module), so3 and upright."""
-    paths = sorted(REAL_MUGS.glob("*.stl"), key=lambda p: int(p.stem))
-    if not paths:
+    if not REAL_MUGS.is_dir():
         print("real mugs: skipped (no ../shared/data/meshes/mugs_train)")
         return None
-    meshes = []
-    for path in paths:
-        mesh = trimesh.load(path, force="mesh")
-        mesh.apply_translation(-mesh.bounds.mean(0))
-        meshes.append(mesh)
+    loaded, paths = load_meshes(REAL_MUGS)  # centred on their bounding boxes
+    order = np.argsort([int(p.stem) for p in paths])  # 0, 1, 2, ... (not 0, 1, 10, ...)
+    meshes = [loaded[i] for i in order]
     rows = []
     for mode in ("so3", "upright"):
         rng = np.random.default_rng(seed)
@@ -156,24 +167,9 @@ def real_mug_section(models: dict, paper_count: int, seed: int = 2023) -> str | 
                     f"median {np.median(c):.2f} mm: {np.round(c, 1).tolist()}",
                     flush=True,
                 )
-                rows.append(
-                    [
-                        mode,
-                        "our inference, "
-                        + (
-                            "our bundled mug"
-                            if model_name.startswith("ours")
-                            else "the paper's model"
-                        ),
-                        "yes" if with_free else "no",
-                        len(c),
-                        f"{np.median(c):.2f}",
-                        f"{np.mean(c):.2f}",
-                        f"{sum(x <= 4.5 for x in c)}/{len(c)}",
-                        f"{np.median([f.seconds for f in fits]):.2f}",
-                        f"{np.median(first):.2f}" if first else "–",
-                    ]
-                )
+                name = "our bundled mug" if model_name.startswith("ours") else "the paper's model"
+                seconds = f"{np.median([f.seconds for f in fits]):.2f}"
+                rows.append(_real_row(mode, f"our inference, {name}", with_free, c, seconds, first))
         paper_model = models.get("paper's mug model")
         if paper_count and paper_model is not None:
             runs = [
@@ -182,18 +178,9 @@ def real_mug_section(models: dict, paper_count: int, seed: int = 2023) -> str | 
             ]
             c = [chamfer_mm(r["completed"], v[1]) for r, v in zip(runs, views, strict=False)]
             print(f"real mugs {mode:<8} paper's method: {np.round(c, 1).tolist()}", flush=True)
+            seconds = f"{np.median([r['seconds'] for r in runs]):.1f}"
             rows.append(
-                [
-                    mode,
-                    "paper's method (its model, its inference)",
-                    "no",
-                    len(c),
-                    f"{np.median(c):.2f}",
-                    f"{np.mean(c):.2f}",
-                    f"{sum(x <= 4.5 for x in c)}/{len(c)}",
-                    f"{np.median([r['seconds'] for r in runs]):.1f}",
-                    f"{np.median(c):.2f}",
-                ]
+                _real_row(mode, "paper's method (its model, its inference)", False, c, seconds, c)
             )
     header = [
         "mode",
