@@ -10,7 +10,8 @@ touching objects). Its parts, in order:
 - ``stacking``: an object standing on another, left joined to it, split at its support face;
 - ``verification``: only what stands on the table, or rests on what does, is an object;
 - ``occlusion``: the pieces of one object that another hides the middle of, joined;
-- ``metrics``: the unseen-object segmentation protocol, for the benchmarks and tests.
+- ``metrics``: the unseen-object segmentation protocol, for the benchmarks and tests;
+- ``masks``: mask operations done in the box around a mask (the whole image's result).
 """
 
 from __future__ import annotations

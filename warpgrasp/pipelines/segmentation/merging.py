@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from .masks import dilate
 from .proposals import renumber
 
 
@@ -378,7 +379,7 @@ def join_flat_bases(
     reach = round(12 * px)
     out = []
     for f in flat:
-        near = ndimage.binary_dilation(f, iterations=reach)
+        near = dilate(f, reach)
         touch = [int((near & m).sum()) for m in masks]
         if not touch or max(touch) == 0:
             out.append(f)

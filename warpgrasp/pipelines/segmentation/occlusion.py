@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
+from .masks import dilate
 from .merging import chromaticity
 
 
@@ -42,8 +42,8 @@ def _in_front(
     """Is ``between`` nearer the camera than ``piece`` where they meet? The border band widens
     once when the narrow one has no depth on a side."""
     for width in (band, 3 * band):
-        grown_piece = ndimage.binary_dilation(piece, iterations=width)
-        grown_between = ndimage.binary_dilation(between, iterations=width)
+        grown_piece = dilate(piece, width)
+        grown_between = dilate(between, width)
         near = np.isfinite(z)
         zp = _border_depths(z, near, piece, grown_between)
         zb = _border_depths(z, near, between, grown_piece)
@@ -93,7 +93,7 @@ def join_occluded(
     masks = [m[box] for m in masks]
     points, height, planar, color = points[box], height[box], planar[box], color[box]
     z = points[..., 2]
-    grown = [ndimage.binary_dilation(m, iterations=band) for m in masks]
+    grown = [dilate(m, band) for m in masks]
     with np.errstate(invalid="ignore"):
         known = [np.isfinite(height[m]).any() for m in masks]
         tops = [

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from .masks import box_of
+
 
 def seed_regions(
     area: np.ndarray, cuts: np.ndarray, min_pixels: int, erode_px: int = 0
@@ -37,12 +39,25 @@ def renumber(labels: np.ndarray) -> np.ndarray:
 def grow_regions(labels: np.ndarray, into: np.ndarray, max_px: float) -> np.ndarray:
     """Give each pixel of ``into`` (H, W) bool that has no label the label of the nearest
     labelled pixel within ``max_px`` pixels (H, W) int32. Pixels already labelled keep theirs."""
-    if not labels.any():
+    labelled = labels > 0
+    if not labelled.any():
         return labels
-    dist, (iy, ix) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
-    grown = labels[iy, ix]
-    take = (labels == 0) & into & (dist <= max_px)
-    return np.where(take, grown, labels).astype(np.int32)
+    # the distance transform runs in the box that holds every labelled pixel and every pixel
+    # that can take a label (the nearest labels are the same: none lies outside it); on the
+    # whole 640x480 image it cost 34 ms a call, most of it on pixels nothing reaches
+    if np.isfinite(max_px):
+        near = np.zeros_like(into)
+        reach = box_of(labelled, int(np.ceil(max_px)))
+        near[reach] = into[reach]
+    else:
+        near = into
+    box = box_of(labelled | near)
+    crop = labels[box]
+    dist, (iy, ix) = ndimage.distance_transform_edt(crop == 0, return_indices=True)
+    take = (crop == 0) & into[box] & (dist <= max_px)
+    out = labels.astype(np.int32)  # a copy
+    out[box] = np.where(take, crop[iy, ix], crop)
+    return out
 
 
 def fill_enclosed(labels: np.ndarray) -> np.ndarray:
