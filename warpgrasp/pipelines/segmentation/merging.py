@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .masks import dilate
+from .masks import box_of, dilate
 from .proposals import renumber
 
 
@@ -126,12 +126,7 @@ def same_colour(
     if np.linalg.norm(chroma[part] - chroma[whole]) > k * config.max_colour_distance:
         return False
     # the bands, in the box around the part grown by the band (all a band can reach)
-    ys, xs = np.nonzero(labels == part)
-    pad = config.band_px + 1
-    box = (
-        slice(max(0, ys.min() - pad), ys.max() + 1 + pad),
-        slice(max(0, xs.min() - pad), xs.max() + 1 + pad),
-    )
+    box = box_of(labels == part, config.band_px + 1)
     lp, lw, c = labels[box] == part, labels[box] == whole, color[box]
     own = core[box]
     near_whole = ndimage.binary_dilation(lw, iterations=config.band_px) & lp & own

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .masks import dilate
+from .masks import box_of, dilate
 from .merging import chromaticity
 
 
@@ -83,12 +83,7 @@ def join_occluded(
     band = max(1, round(config.band_px * masks[0].shape[1] / 640))
     # everything below happens in the box around the objects (it took 70 ms a frame on the
     # whole of tabletop_00's, 32-41 ms in the box)
-    ys, xs = np.nonzero(np.logical_or.reduce(masks))
-    pad = 3 * band + 1
-    box = (
-        slice(max(0, ys.min() - pad), ys.max() + pad + 1),
-        slice(max(0, xs.min() - pad), xs.max() + pad + 1),
-    )
+    box = box_of(np.logical_or.reduce(masks), 3 * band + 1)
     full = masks
     masks = [m[box] for m in masks]
     points, height, planar, color = points[box], height[box], planar[box], color[box]

@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 
 from ...frames import RGBDFrame
 from ..tabletop import TabletopConfig, base_out_of_view, colour_contrast
+from .masks import widen
 from .support import WorkSurface
 
 
@@ -31,13 +32,6 @@ class VerifyConfig:
     # or the table itself at 6.6-9.3 (a patch by tabletop_06's back edge, a chair's edge
     # behind tabletop_04's table), which the tabletop segmenter's 2 cm let through
     low_object_m: float = 0.04
-
-
-def _grown(box: tuple[slice, slice], pad: int, shape: tuple[int, ...]) -> tuple[slice, slice]:
-    return (
-        slice(max(0, box[0].start - pad), min(shape[0], box[0].stop + pad)),
-        slice(max(0, box[1].start - pad), min(shape[1], box[1].stop + pad)),
-    )
 
 
 def _extent_along_table(points: np.ndarray, normal: np.ndarray) -> float:
@@ -117,7 +111,7 @@ def _rests_on_neighbour(
 ) -> bool:
     """Do the lowest tenth of region k's own points (of ``area``) lie within ``rest_gap_m`` of
     a supported neighbour's points (median nearest distance)?"""
-    box = _grown(boxes[k - 1], 8, labels.shape)
+    box = widen(boxes[k - 1], 8, labels.shape)
     lab = labels[box]
     m = lab == k
     hk = surface.height[box][m & area[box]]
