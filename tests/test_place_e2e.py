@@ -175,6 +175,7 @@ def test_a_placement_demonstrated_on_one_frame_transfers_to_other_instances(tmp_
             "user",
         )
         assert recorded["self_error_mm"] < 5 and "warning" not in recorded  # measured 2.2 mm
+        assert recorded["on_rod"] is False  # a bowl sits on a mug's rim, not on its handle
         names = {d["name"]: d["source"] for d in client.place_demonstrations()}
         assert names["mine"] == "user" and names["bowl_on_mug"] == "bundled"
         scene = tabletop_scene(["bowl", "mug"], seed=3)

@@ -10,17 +10,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..frames import FrameError, RGBDFrame, parse_pose
 from ..models.placing.demonstration import (
+    CONTACT_M,
     PlaceDemonstration,
     PlaceDemonstrationError,
     record_placement,
     transfer_placement,
 )
+from ..models.placing.rods import Rod, find_rods, rod_touched
 from ..models.placing.selection import surface_gap_m
 from .demonstrations import DemonstrationStore
-from .placement import PlacementError, categories, fit_pair
+from .placement import PlacementError, categories, fit_pair, rod_cloud
+from .shape import ShapedObject
 
 if TYPE_CHECKING:
     from .predict import Pipeline
@@ -30,6 +34,9 @@ if TYPE_CHECKING:
 # from a frame of it resting there (the bowl hides the mug's top, and the mug is fitted badly)
 SELF_ERROR_WARN_MM = 5.0
 PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
+# a placement whose contact lies this much on one rod hangs on it (the bundled mug on its
+# tree: 28 of 100 contact points within 1.5 cm of the branch's axis, the rest on the post)
+ROD_SHARE = 0.2
 PLACEMENTS_FOLDER = "placements"  # under the grasp demonstrations' folder
 
 
@@ -40,6 +47,25 @@ def placement_store(demonstrations_dir: str | Path) -> DemonstrationStore[PlaceD
         PlaceDemonstration.load,
         PlaceDemonstrationError,
     )
+
+
+def _demonstrated_rod(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    parent: ShapedObject,
+    child_placed: np.ndarray,
+    up: np.ndarray | None,
+) -> Rod | None:
+    """The rod of the parent seen in ``frame`` that the placed child (its fitted points (N, 3)
+    at the placement) hangs on: the one at least ROD_SHARE of the parent's contact points lie
+    on (a mug's handle on a tree's branch); None for a placement that is not on a rod (a bowl
+    on a mug's rim) or a parent not fitted upright."""
+    if up is None or parent.fit is None or parent.fit.mode != "upright":
+        return None
+    dist, _ = cKDTree(child_placed).query(parent.fit.completed, distance_upper_bound=CONTACT_M)
+    contact = parent.fit.completed[np.isfinite(dist)]
+    rods = find_rods(rod_cloud(pipeline, frame, parent), up)
+    return rod_touched(rods, contact, max(5, int(np.ceil(ROD_SHARE * len(contact)))))
 
 
 def record_place_demonstration(
@@ -83,6 +109,7 @@ def record_place_demonstration(
     if motion is None and pair.up is not None and pre_place_m is None:
         pre = pair.up * PRE_PLACE_M
     wanted = c_fit.completed @ move[:3, :3].T + move[:3, 3]  # the child's fit, placed
+    rod = _demonstrated_rod(pipeline, frame, pair.parent, wanted, pair.up)
     try:
         demo = record_placement(
             name,
@@ -97,6 +124,7 @@ def record_place_demonstration(
             c_fit.latent,
             p_fit.latent,
             p_fit.scale,
+            rod,
         )
     except PlaceDemonstrationError as exc:
         raise PlacementError("demonstration", str(exc)) from None
@@ -120,6 +148,7 @@ def record_place_demonstration(
             "child_id": pair.child_id,
             "parent_id": pair.parent_id,
             "placed_in_frame": motion is None,
+            "on_rod": rod is not None,  # carried by the rod seen where one is (models/placing/rods)
             "child_fit_observed_mm": round(c_fit.observed_chamfer_m * 1000, 2),
             "parent_fit_observed_mm": round(p_fit.observed_chamfer_m * 1000, 2),
         }

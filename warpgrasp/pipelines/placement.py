@@ -19,6 +19,7 @@ from ..models.placing.demonstration import PlaceDemonstration
 from ..models.placing.predict import predict_placement
 from ..models.placing.selection import cross_prediction_errors
 from ..results import Grasp, PlaceRequest, PlaceResult, Pose
+from .clouds import mask_to_cloud
 from .demonstrations import pick_object
 from .shape import ShapedObject, ShapeStage, shaped_result
 
@@ -170,6 +171,18 @@ def fit_pair(
     return FittedPair(shaped[ci], shaped[pi], ci, pi, up, offset, t1 - t0, time.perf_counter() - t1)
 
 
+def rod_cloud(pipeline: Pipeline, frame: RGBDFrame, parent: ShapedObject) -> np.ndarray:
+    """The parent's cloud for finding the rod a demonstration hangs the child on: its whole
+    mask (less the flying pixels), not eroded and not thinned. A rendered tree's 8-10 mm
+    branches are 6-8 pixels wide at 0.9 m, and the object cloud's two-pixel erosion left
+    little of them: on 12 rendered trees (bench/placement.py's frames, SYNTHETIC) 10 of their
+    28 branches were found in the object cloud, 16 with a one-pixel erosion, 20 with none
+    (none spurious in any)."""
+    config = replace(pipeline.perception.cloud_config, erode_px=0, max_points=20000)
+    cloud = mask_to_cloud(frame, parent.cloud.mask, config)
+    return parent.cloud.points if cloud is None else cloud.points
+
+
 def place(
     pipeline: Pipeline, frame: RGBDFrame, request: PlaceRequest, demos: list[PlaceDemonstration]
 ) -> PlaceResult:
@@ -186,9 +199,10 @@ def place(
     )  # fmt: skip
     assert child.fit is not None and parent.fit is not None
     timings = {"perception_ms": pair.perception_s * 1000, "shape_ms": pair.shape_s * 1000}
+    parent_seen = parent.cloud.points if demo.rod is None else rod_cloud(pipeline, frame, parent)
     placement = predict_placement(
         demo, child.fit, parent.fit, refine=request.refine,
-        child_observed=child.cloud.points, parent_observed=parent.cloud.points,
+        child_observed=child.cloud.points, parent_observed=parent_seen,
     )  # fmt: skip
     timings["placement_ms"] = (placement.seconds + placement.refine_seconds) * 1000
     t2 = time.perf_counter()

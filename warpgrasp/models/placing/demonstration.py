@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from ..arrays_file import read_arrays, write_arrays
 from ..grasping.kabsch import kabsch
+from .rods import Rod
 
 PLACE_FORMAT_VERSION = 1
 CONTACT_M = 0.03  # child-parent pairs closer than this define the placement
@@ -50,6 +51,17 @@ class PlaceDemonstration:
     parent_latent: np.ndarray = field(default_factory=lambda: np.zeros(0))
     parent_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
     metadata: dict[str, Any] = field(default_factory=dict)
+    # (P, 3) the parent points at ``parent_indices`` as demonstrated, in the parent's frame
+    parent_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    # (2, 3) root and direction, parent frame, of the rod the child hangs on (a tree's branch;
+    # models/placing/rods.py); (0, 3) where the contact is not on a rod
+    parent_rod: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def rod(self) -> Rod | None:
+        if self.parent_rod.shape != (2, 3) or len(self.parent_points) != self.num_points:
+            return None
+        return Rod(self.parent_rod[0], self.parent_rod[1], 0.0)
 
     @property
     def num_points(self) -> int:
@@ -73,6 +85,8 @@ class PlaceDemonstration:
             "child_scale": self.child_scale.astype(np.float64),
             "parent_latent": self.parent_latent.astype(np.float64),
             "parent_scale": self.parent_scale.astype(np.float64),
+            "parent_points": self.parent_points.astype(np.float64),
+            "parent_rod": self.parent_rod.astype(np.float64),
         }
         return write_arrays(path, arrays, meta)
 
@@ -120,6 +134,17 @@ class PlaceDemonstration:
             k: v for k, v in meta.items() if k not in ("name", "child", "parent", "format_version")
         }
         get = lambda k, default: arrays[k].astype(np.float64) if k in arrays else default  # noqa: E731
+        points, rod = get("parent_points", np.zeros((0, 3))), get("parent_rod", np.zeros((0, 3)))
+        if len(points) and points.shape != (p, 3):
+            raise PlaceDemonstrationError(
+                f"{path}: parent_points must be ({p}, 3), got {points.shape}"
+            )
+        if len(rod) and (
+            rod.shape != (2, 3) or not np.isfinite(rod).all() or np.linalg.norm(rod[1]) < 0.5
+        ):
+            raise PlaceDemonstrationError(
+                f"{path}: parent_rod must be (2, 3): a root and a unit direction, got {rod.shape}"
+            )
         return cls(
             meta["name"],
             meta["child"],
@@ -134,6 +159,8 @@ class PlaceDemonstration:
             get("parent_latent", np.zeros(0)),
             get("parent_scale", np.ones(3)),
             extra,
+            points,
+            rod,
         )
 
 
@@ -166,11 +193,13 @@ def record_placement(
     child_latent: np.ndarray | None = None,
     parent_latent: np.ndarray | None = None,
     parent_scale: np.ndarray | None = None,
+    parent_rod: Rod | None = None,
 ) -> PlaceDemonstration:
     """A demonstration from both fitted objects at the placement, in one frame.
 
     ``*_completed``: the fits' canonical points (N, 3) in that frame; ``*_pose``: object -> frame
-    (no scale); ``pre_place_m``: the start of the last motion minus the target, in that frame."""
+    (no scale); ``pre_place_m``: the start of the last motion minus the target, in that frame;
+    ``parent_rod``: the rod the child hangs on, in that frame, where it does."""
     child_completed = np.asarray(child_completed, np.float64)
     parent_completed = np.asarray(parent_completed, np.float64)
     dist, _ = cKDTree(child_completed).query(parent_completed, k=1)
@@ -186,6 +215,8 @@ def record_placement(
         child_completed[nb.ravel()], child_pose
     ).reshape(*nb.shape, 3)
     parent_pose = np.asarray(parent_pose, np.float64)
+    to_parent = np.linalg.inv(parent_pose)
+    rod = np.zeros((0, 3)) if parent_rod is None else parent_rod.moved(to_parent).as_array()
     return PlaceDemonstration(
         name,
         child,
@@ -193,12 +224,15 @@ def record_placement(
         nb.astype(np.int64),
         offsets,
         kept.astype(np.int64),
-        np.linalg.inv(parent_pose) @ child_pose,
+        to_parent @ child_pose,
         parent_pose[:3, :3].T @ np.asarray(pre_place_m, np.float64),
         np.zeros(0) if child_latent is None else np.asarray(child_latent, np.float64),
         np.asarray(child_scale, np.float64),
         np.zeros(0) if parent_latent is None else np.asarray(parent_latent, np.float64),
         np.ones(3) if parent_scale is None else np.asarray(parent_scale, np.float64),
+        {},
+        _local(parent_completed[kept], parent_pose),
+        rod,
     )
 
 

@@ -1,11 +1,19 @@
 """A placement from two fitted objects: the demonstration's transfer (interaction warping),
 then the smallest translation that takes the child out of the parent where the warped shapes
-overlap (the original stops after the transfer)."""
+overlap (the original stops after the transfer).
+
+Where the demonstration hangs the child on a rod (a mug on a tree's branch) and the rod is seen
+in the parent's cloud, the contact is carried to the seen rod instead of the fitted parent,
+and the refinement threads the child on that rod (models/placing/rods.py): the fitted tree is
+worst exactly at its branches. Measured on bench/placement.py's first 20 mug-on-tree trials
+of each kind (SYNTHETIC, 2026-12-17, with the refinement): clean full clouds, procedural mugs
+upright 11/20 placed against 6/20 by the fitted tree, tilted 6/20 against 7/20, the REAL mug
+meshes upright 17/20 against 15/20; rendered frames through the pipeline 4/12 against 3/12."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -13,6 +21,7 @@ from ..shape.inference import ShapeFit
 from .contact import Contact, Surface
 from .demonstration import PlaceDemonstration, transfer_placement
 from .local_fit import align_region
+from .rods import ON_ROD_M, Rod, find_rods, nearest_in_azimuth, rod_move, threading_offset
 
 REFINE_POINTS = 6000  # surface points per object for the refinement (about 3 mm apart on a tree)
 # A refinement is a small correction: one that must move the child further than this to clear
@@ -45,6 +54,44 @@ def _aligned(fit: ShapeFit, indices: np.ndarray, observed: np.ndarray | None) ->
     return _moved(fit.completed, align_region(fit.completed, indices, observed))
 
 
+@dataclass
+class RodAnchor:
+    """A demonstration's contact carried to a rod seen in the frame (models/placing/rods)."""
+
+    demo: PlaceDemonstration  # the demonstration's pairs on the rod only
+    parent_points: np.ndarray  # (N, 3) the fitted parent's points, those pairs' carried
+    rod: Rod  # the rod seen, in the frame
+    move: np.ndarray  # (4, 4) the demonstration's parent frame -> the frame, by the rods
+
+
+def _on_seen_rod(
+    demo: PlaceDemonstration, parent: ShapeFit, observed: np.ndarray | None
+) -> RodAnchor | None:
+    """Where the demonstration hangs the child on a rod (a tree's branch): its pairs on the rod
+    carried to the rod seen in ``observed`` (the one pointing nearest where the fit puts the
+    demonstrated rod); None where there is no rod to go by (no rod in the demonstration, no
+    cloud, a parent not upright, no rod seen)."""
+    demo_rod = demo.rod
+    if demo_rod is None or observed is None or len(observed) == 0 or parent.mode != "upright":
+        return None
+    up = parent.pose[:3, 2] / np.linalg.norm(parent.pose[:3, 2])
+    seen = nearest_in_azimuth(find_rods(observed, up), parent.pose[:3, :3] @ demo_rod.direction, up)
+    keep = demo_rod.distance(demo.parent_points) < ON_ROD_M  # (P,)
+    if seen is None or keep.sum() < 3:
+        return None
+    move = rod_move(demo.parent_points[keep], demo_rod, np.array([0.0, 0.0, 1.0]), seen, up)
+    points = parent.completed.copy()
+    points[demo.parent_indices[keep]] = _moved(demo.parent_points[keep], move)
+    on_rod = replace(
+        demo,
+        child_neighbours=demo.child_neighbours[keep],
+        child_offsets=demo.child_offsets[keep],
+        parent_indices=demo.parent_indices[keep],
+        parent_points=demo.parent_points[keep],
+    )
+    return RodAnchor(on_rod, points, seen, move)
+
+
 def predict_placement(
     demo: PlaceDemonstration,
     child: ShapeFit,
@@ -54,10 +101,15 @@ def predict_placement(
     parent_observed: np.ndarray | None = None,
 ) -> Placement:
     """Where ``child`` goes on ``parent`` (both fitted in one frame) by ``demo``; with the
-    observed clouds (M, 3), each contact region is first aligned to what was seen of it."""
+    observed clouds (M, 3), each contact region is first aligned to what was seen of it (or,
+    for a demonstration on a rod, carried to the rod seen in ``parent_observed``)."""
     t0 = time.perf_counter()
+    anchor = _on_seen_rod(demo, parent, parent_observed)
+    if anchor is not None:
+        demo, parent_points = anchor.demo, anchor.parent_points
+    else:
+        parent_points = _aligned(parent, demo.parent_indices, parent_observed)
     child_points = _aligned(child, demo.child_neighbours, child_observed)
-    parent_points = _aligned(parent, demo.parent_indices, parent_observed)
     pred = transfer_placement(
         demo, child_points, child.pose, parent_points, parent.pose, parent.mode == "upright"
     )
@@ -68,7 +120,10 @@ def predict_placement(
         Surface.from_mesh(_moved(child.vertices, motion), child.faces, REFINE_POINTS),
         Surface.from_mesh(parent.vertices, parent.faces, REFINE_POINTS),
     )
-    offset = contact.separate() if refine else np.zeros(3)
+    if anchor is not None and refine:
+        offset = threading_offset(_moved(child.completed, motion), anchor.rod)
+    else:
+        offset = contact.separate() if refine else np.zeros(3)
     if np.linalg.norm(offset) > REFINE_MAX_M:
         offset = np.zeros(3)
     shift = np.eye(4)

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..placing.contact import Contact, Surface
 from ..placing.demonstration import PlaceDemonstration, PlaceDemonstrationError, record_placement
+from ..placing.rods import rod_from_line
 from ..shape.model import ShapeModel
 
 PLACE_DEMO_DIR = Path(__file__).resolve().parent / "place_demos"
@@ -100,6 +101,10 @@ def child_pose_at_rest(
 
 def build_bundled_placement(task: str, child: ShapeModel, parent: ShapeModel) -> PlaceDemonstration:
     pose, pre_place = child_pose_at_rest(task, child, parent)
+    rod = None
+    if task == "mug_on_tree":  # the handle hangs on branch 0: carried by the branch seen
+        centre, direction = _branch(parent.instance_points())
+        rod = rod_from_line(centre, direction, np.zeros(3), np.array([0.0, 0.0, 1.0]))
     demo = record_placement(
         task,
         child.category,
@@ -112,6 +117,7 @@ def build_bundled_placement(task: str, child: ShapeModel, parent: ShapeModel) ->
         pre_place,
         np.zeros(child.num_components),
         np.zeros(parent.num_components),
+        parent_rod=rod,
     )
     demo.metadata["source"] = "bundled"
     return demo

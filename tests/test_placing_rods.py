@@ -1,0 +1,222 @@
+"""Rods found in an upright parent's cloud (a mug tree's branches), the carrying of a
+demonstration's contact from one rod to another, and the threading of a ring on a rod."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+
+from warpgrasp.models.placing.demonstration import PlaceDemonstration, PlaceDemonstrationError
+from warpgrasp.models.placing.predict import _on_seen_rod
+from warpgrasp.models.placing.rods import (
+    CLEARANCE_M,
+    Rod,
+    find_rods,
+    rod_move,
+    rod_touched,
+    threading_offset,
+)
+from warpgrasp.models.shape.rotations import axis_angle
+from warpgrasp.models.zoo.place_demos import load_bundled_placements
+
+UP = np.array([0.0, 0.0, 1.0])
+BRANCH_R = 0.0045
+
+
+def _direction(azimuth_deg: float, rise_deg: float) -> np.ndarray:
+    a, r = np.radians(azimuth_deg), np.radians(rise_deg)
+    return np.array([np.cos(a) * np.cos(r), np.sin(a) * np.cos(r), np.sin(r)])
+
+
+def _tree(branches: list[tuple[float, float, float]]) -> trimesh.Trimesh:
+    """A mug tree: a base, a post 1 cm thick and 30 cm tall, and 10 cm branches 9 mm thick
+    leaving the post's axis at (height m, azimuth deg, rise deg)."""
+    parts = [
+        trimesh.creation.cylinder(0.06, 0.015, transform=trimesh.transformations.translation_matrix([0, 0, 0.0075])),
+        trimesh.creation.cylinder(0.01, 0.3, transform=trimesh.transformations.translation_matrix([0, 0, 0.15])),
+    ]  # fmt: skip
+    for height, azimuth, rise in branches:
+        d = _direction(azimuth, rise)
+        start = np.array([0.0, 0.0, height])
+        parts.append(trimesh.creation.cylinder(BRANCH_R, segment=[start, start + 0.1 * d]))
+    return trimesh.util.concatenate(parts)
+
+
+def _cloud(mesh: trimesh.Trimesh, count: int, camera: np.ndarray | None = None) -> np.ndarray:
+    """Surface points, 1 mm noise; with ``camera`` (3,), only those facing it (a partial view)."""
+    rng = np.random.default_rng(0)
+    pts, face = trimesh.sample.sample_surface(mesh, count, seed=1)
+    pts = np.asarray(pts)
+    if camera is not None:
+        facing = np.einsum("ij,ij->i", mesh.face_normals[face], camera - pts) > 0
+        pts = pts[facing]
+    return pts + rng.normal(scale=0.001, size=pts.shape)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(
+        np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+    )
+
+
+BRANCHES = [(0.2, 0.0, 30.0), (0.25, 120.0, 15.0), (0.17, -110.0, 40.0)]
+
+
+@pytest.mark.parametrize("view", ["full", "partial"])
+def test_the_branches_of_a_tree_are_found_with_their_directions(view):
+    camera = None if view == "full" else np.array([0.6, 0.2, 0.6])
+    rods = find_rods(_cloud(_tree(BRANCHES), 20000, camera), UP)
+    assert len(rods) == len(BRANCHES)
+    for height, azimuth, rise in BRANCHES:
+        want = _direction(azimuth, rise)
+        rod = min(rods, key=lambda r: _angle_deg(r.direction, want))
+        # measured (full / partial view): 0.1-0.7 / 0.4-1.0 degrees; roots 0.3-1.1 / 3.2-8.1 mm
+        # from where the branch leaves the post's axis (a post seen from one side); lengths
+        # 101-103 / 95-106 mm for 100 mm and the cap; 90% of the points 5.1-5.9 mm from the
+        # axis of a 4.5 mm branch with 1 mm noise
+        assert _angle_deg(rod.direction, want) < 3.0
+        assert np.linalg.norm(rod.root - [0, 0, height]) < 0.02
+        assert 0.085 < rod.length_m < 0.115
+        assert 0.0035 < rod.radius_m < 0.009
+
+
+def test_two_branches_leaving_the_post_at_one_height_are_two_rods():
+    branches = [(0.22, 0.0, 20.0), (0.22, 45.0, 20.0)]
+    rods = find_rods(_cloud(_tree(branches), 20000), UP)
+    assert len(rods) == 2
+    for _, azimuth, rise in branches:
+        # measured 0.5-0.6 degrees
+        assert min(_angle_deg(r.direction, _direction(azimuth, rise)) for r in rods) < 2.0
+
+
+def test_a_post_alone_has_no_rods():
+    assert find_rods(_cloud(_tree([]), 20000), UP) == []
+    assert find_rods(np.zeros((3, 3)), UP) == []
+
+
+def test_contact_is_carried_to_the_same_place_on_another_rod():
+    demo = Rod(np.array([0.0, 0.0, 0.2]), _direction(0.0, 10.0), 0.1)
+    seen = Rod(np.array([0.3, 0.1, 0.25]), _direction(135.0, 35.0), 0.08)
+    # contact points along the demo rod 2-6 cm out, and one 1 cm under it at 4 cm
+    along = np.linspace(0.02, 0.06, 9)
+    below = np.cross(demo.direction, np.cross(UP, demo.direction))  # up, across the rod
+    below /= -np.linalg.norm(below)
+    contact = np.vstack(
+        [
+            demo.root + along[:, None] * demo.direction,
+            demo.root + 0.04 * demo.direction + 0.01 * below,
+        ]
+    )
+    move = rod_move(contact, demo, UP, seen, UP)
+    moved = contact @ move[:3, :3].T + move[:3, 3]
+    assert np.allclose(seen.distance(moved[:-1]), 0.0, atol=1e-9)
+    assert np.allclose(seen.along(moved[:-1]), along, atol=1e-9)
+    assert seen.distance(moved[-1:])[0] == pytest.approx(0.01)
+    assert (moved[-1] - (seen.root + 0.04 * seen.direction))[2] < -0.008  # still under it
+    # a shorter seen rod: the contact's middle stays a centimetre short of the tip
+    short = Rod(seen.root, seen.direction, 0.03)
+    moved = contact @ rod_move(contact, demo, UP, short, UP)[:3, :3].T
+    moved += rod_move(contact, demo, UP, short, UP)[:3, 3]
+    assert short.along(moved[4:5])[0] == pytest.approx(0.02)
+
+
+def _ring(centre: np.ndarray, axis: np.ndarray, inner_r: float = 0.009) -> np.ndarray:
+    """Points on a ring (a handle's hole of radius ``inner_r``) around ``axis`` at ``centre``."""
+    ring = trimesh.creation.torus(inner_r + 0.003, 0.003)
+    z = np.array([0.0, 0.0, 1.0])
+    turn = np.cross(z, axis)
+    if np.linalg.norm(turn) > 1e-9:
+        ring.apply_transform(
+            np.vstack(
+                [np.hstack([axis_angle(turn, np.arccos(z @ axis)), np.zeros((3, 1))]), [0, 0, 0, 1]]
+            )
+        )
+    ring.apply_translation(centre)
+    return np.asarray(trimesh.sample.sample_surface(ring, 3000, seed=0)[0])
+
+
+def test_a_ring_off_centre_is_threaded_with_room_for_the_rod():
+    rod = Rod(np.array([0.0, 0.0, 0.2]), _direction(30.0, 20.0), 0.1, BRANCH_R)
+    at = rod.root + 0.05 * rod.direction
+    across = np.cross(rod.direction, UP)
+    across /= np.linalg.norm(across)
+    ring = _ring(at + 0.006 * across, rod.direction)  # the rod 3 mm from the ring's inside
+    assert rod.distance(ring).min() < BRANCH_R
+    offset = threading_offset(ring, rod)
+    assert abs(offset @ rod.direction) < 1e-9  # across the rod only
+    assert rod.distance(ring + offset).min() >= BRANCH_R + CLEARANCE_M - 0.0005
+    assert np.linalg.norm(offset) < 0.0045  # the least move: 3.5 mm, on a 1 mm grid
+
+
+def test_a_ring_away_from_the_rod_is_left_where_it_is():
+    rod = Rod(np.array([0.0, 0.0, 0.2]), _direction(30.0, 20.0), 0.1, BRANCH_R)
+    far = _ring(rod.root + 0.05 * rod.direction + [0.0, 0.0, -0.05], rod.direction)
+    assert np.allclose(threading_offset(far, rod), 0.0, atol=1e-12)  # out of reach
+    centred = _ring(rod.root + 0.05 * rod.direction, rod.direction)
+    assert np.allclose(threading_offset(centred, rod), 0.0, atol=1e-12)  # room already
+
+
+def test_a_ring_beside_the_rod_is_moved_onto_it():
+    rod = Rod(np.array([0.0, 0.0, 0.2]), _direction(30.0, 20.0), 0.1, BRANCH_R)
+    across = np.cross(rod.direction, UP)
+    across /= np.linalg.norm(across)
+    centre = rod.root + 0.05 * rod.direction + 0.017 * across  # the rod outside the ring
+    ring = _ring(centre, rod.direction)
+    offset = threading_offset(ring, rod)
+    assert rod.distance((centre + offset)[None])[0] < 0.009 - BRANCH_R - CLEARANCE_M + 0.0005
+    assert rod.distance(ring + offset).min() >= BRANCH_R + CLEARANCE_M - 0.0005
+
+
+def test_the_rod_a_contact_lies_on():
+    rods = [Rod(np.zeros(3), _direction(0, 0), 0.1), Rod(np.zeros(3), _direction(90, 0), 0.1)]
+    on_second = np.stack([np.zeros(10), np.linspace(0.02, 0.08, 10), np.zeros(10)], 1)
+    assert rod_touched(rods, on_second) is rods[1]
+    assert rod_touched(rods, on_second, least=11) is None
+    beyond = on_second + np.array([0.0, 0.2, 0.0])  # on the second's line, past its tip
+    assert rod_touched(rods, beyond) is None
+
+
+def test_the_bundled_mug_tree_demonstration_hangs_the_mug_on_a_branch(tmp_path):
+    demo = next(d for d in load_bundled_placements() if d.name == "mug_on_tree")
+    rod = demo.rod
+    assert rod is not None and rod.direction[0] > 0.9  # branch 0, along +x
+    on = rod.distance(demo.parent_points) < 0.015
+    assert on.sum() >= 0.2 * demo.num_points
+    back = PlaceDemonstration.load(demo.save(tmp_path / "d.npz"))
+    assert np.array_equal(back.parent_rod, demo.parent_rod)
+    assert np.array_equal(back.parent_points, demo.parent_points)
+    for other in load_bundled_placements():
+        assert other.name == "mug_on_tree" or other.rod is None
+    demo.parent_rod = np.zeros((2, 2))
+    with pytest.raises(PlaceDemonstrationError, match="parent_rod"):
+        PlaceDemonstration.load(demo.save(tmp_path / "bad.npz"))
+
+
+def test_a_demonstration_on_a_branch_is_carried_to_the_branch_seen():
+    demo = next(d for d in load_bundled_placements() if d.name == "mug_on_tree")
+    yaw = np.radians(70.0)
+    pose = np.eye(4)
+    pose[:3, :3] = axis_angle(UP, yaw)
+    pose[:3, 3] = [0.1, -0.2, 0.0]
+    # the tree seen: branch 0 where the fit puts the demonstration's branch, turned 25 degrees
+    # (the fit's yaw is off), and another branch across the post
+    branches = [(0.2, 70.0 + 25.0, 25.0), (0.24, 70.0 + 180.0, 20.0)]
+    tree = _tree(branches)
+    tree.apply_translation(pose[:3, 3])
+    fit = SimpleNamespace(
+        pose=pose, mode="upright", completed=np.zeros((demo.parent_indices.max() + 1, 3))
+    )
+    anchor = _on_seen_rod(demo, fit, _cloud(tree, 20000))
+    assert anchor is not None
+    assert _angle_deg(anchor.rod.direction, _direction(95.0, 25.0)) < 4.0
+    carried = anchor.parent_points[anchor.demo.parent_indices]
+    assert np.median(anchor.rod.distance(carried)) < 0.012  # as close as on the demo's branch
+    assert anchor.demo.num_points < demo.num_points  # the pairs on the branch only
+    assert (
+        _on_seen_rod(demo, SimpleNamespace(**{**vars(fit), "mode": "so3"}), _cloud(tree, 2000))
+        is None
+    )
+    assert _on_seen_rod(demo, fit, None) is None
