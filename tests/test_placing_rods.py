@@ -19,7 +19,7 @@ from warpgrasp.models.placing.rods import (
     rod_touched,
     threading_offset,
 )
-from warpgrasp.models.shape.rotations import axis_angle
+from warpgrasp.models.shape.rotations import align_vectors, axis_angle
 from warpgrasp.models.zoo.place_demos import load_bundled_placements
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -125,16 +125,8 @@ def test_contact_is_carried_to_the_same_place_on_another_rod():
 
 def _ring(centre: np.ndarray, axis: np.ndarray, inner_r: float = 0.009) -> np.ndarray:
     """Points on a ring (a handle's hole of radius ``inner_r``) around ``axis`` at ``centre``."""
-    ring = trimesh.creation.torus(inner_r + 0.003, 0.003)
-    z = np.array([0.0, 0.0, 1.0])
-    turn = np.cross(z, axis)
-    if np.linalg.norm(turn) > 1e-9:
-        ring.apply_transform(
-            np.vstack(
-                [np.hstack([axis_angle(turn, np.arccos(z @ axis)), np.zeros((3, 1))]), [0, 0, 0, 1]]
-            )
-        )
-    ring.apply_translation(centre)
+    ring = trimesh.creation.torus(inner_r + 0.003, 0.003)  # about z
+    ring.vertices = ring.vertices @ align_vectors(UP, axis).T + centre
     return np.asarray(trimesh.sample.sample_surface(ring, 3000, seed=0)[0])
 
 

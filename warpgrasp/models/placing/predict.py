@@ -61,7 +61,6 @@ class RodAnchor:
     demo: PlaceDemonstration  # the demonstration's pairs on the rod only
     parent_points: np.ndarray  # (N, 3) the fitted parent's points, those pairs' carried
     rod: Rod  # the rod seen, in the frame
-    move: np.ndarray  # (4, 4) the demonstration's parent frame -> the frame, by the rods
 
 
 def _on_seen_rod(
@@ -89,7 +88,7 @@ def _on_seen_rod(
         parent_indices=demo.parent_indices[keep],
         parent_points=demo.parent_points[keep],
     )
-    return RodAnchor(on_rod, points, seen, move)
+    return RodAnchor(on_rod, points, seen)
 
 
 def predict_placement(

@@ -216,13 +216,12 @@ def threading_offset(
     Why: a mug hangs on a branch 8-10 mm thick through a handle hole 11-30 mm wide, and the
     transfer leaves the hole 5-17 mm beside the branch (20 clean procedural trials, SYNTHETIC)
     while the branch seen is within 2.5 mm of the true one: the seen rod decides."""
-    along = rod.along(points)
-    on = points[(along >= 0) & (along <= rod.length_m)]  # where the rod is
-    near = on[rod.distance(on) < HOLE_NEAR_M]
+    along, dist = rod.along(points), rod.distance(points)  # (N,), (N,)
+    by_rod = (along >= 0) & (along <= rod.length_m) & (dist < HOLE_NEAR_M)  # where the rod is
+    near, a = points[by_rod], along[by_rod]
     if len(near) < SECTORS:
         return np.zeros(3)
-    a = rod.along(near)
-    close = rod.distance(near) < HOLE_NEAR_M / 2
+    close = dist[by_rod] < HOLE_NEAR_M / 2
     centre = float(np.median(a[close])) if close.any() else float(np.median(a))
     ring = near[np.abs(a - centre) < HOLE_SLAB_M]
     e1 = np.cross(rod.direction, [0.0, 0.0, 1.0])  # a basis across the rod
