@@ -4,6 +4,7 @@ failing frame recorded while the batch goes on. The real pipeline's replay is te
 from __future__ import annotations
 
 import json
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -150,3 +151,26 @@ def test_in_process_workers_each_run_a_pipeline_built_on_their_own_thread(
     assert all(build == run for build, run in ran)
     assert 1 <= len(built) <= 2 and len(set(built)) == len(built)  # one per thread at most
     assert loads == [1]
+
+
+def test_ctrl_c_stops_the_run_even_when_its_keyboardinterrupt_is_swallowed(tmp_path) -> None:
+    """The KeyboardInterrupt of a Ctrl-C can surface inside code that drops it (a finaliser,
+    a library's broad except): the run still stops after the frame in flight, marked so."""
+    inp = tmp_path / "in"
+    for k in range(6):
+        save_frame(inp / f"f{k}", 10 + k)
+
+    def swallowing_progress(done: int, total, summary) -> None:
+        if done == 2:
+            try:
+                signal.raise_signal(signal.SIGINT)  # the handler runs here, on the main thread
+            except KeyboardInterrupt:
+                pass  # ...and its exception goes nowhere
+
+    out = tmp_path / "out"
+    config = ReplayConfig(meshes="none", views=False)
+    summary = Replay(inp, out, [stub_predict], config).run(swallowing_progress)
+    assert summary.interrupted and not summary.complete
+    assert summary.ok == 2  # nothing taken after the stop
+    assert json.loads((out / "summary.json").read_text())["complete"] is False
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored

@@ -33,6 +33,7 @@ RESULTS_NAME = "results.jsonl"
 SUMMARY_NAME = "summary.json"
 CONFIG_NAME = "replay.json"
 MESH_FORMATS = ("glb", "ply", "none")
+STOP_POLL_S = 0.25  # how soon a stop signal that reached another thread is acted on
 
 PredictFn = Callable[[RGBDFrame, PredictOptions], PredictResult]
 
@@ -299,17 +300,35 @@ class Replay:
         if self.input.is_dir():  # cheap to count up front
             listed = list(sources)
             total, sources = len(listed), iter(listed)
-        previous = {signal.SIGTERM: signal.getsignal(signal.SIGTERM)} if _main_thread() else {}
+        # Ctrl-C and SIGTERM stop the run. The handler records the signal before it raises:
+        # a KeyboardInterrupt raised while the main thread runs someone else's code (a
+        # finaliser, a callback that catches it) is lost, and a signal that lands on another
+        # thread reaches the main one only when it next runs Python, so the loop also checks
+        # the record, at least every STOP_POLL_S.
+        stops: list[int] = []
+
+        def on_stop(signum: int, frame: Any) -> None:
+            stops.append(signum)
+            raise KeyboardInterrupt(f"signal {signum}")
+
+        stop_signals = (signal.SIGINT, signal.SIGTERM)
+        previous = {sig: signal.getsignal(sig) for sig in stop_signals} if _main_thread() else {}
         for sig in previous:
-            signal.signal(sig, _raise_interrupt)  # SIGTERM stops like Ctrl-C
+            signal.signal(sig, on_stop)
         free = list(self.processors)
         busy: dict[Future[dict[str, Any]], FrameProcessor] = {}
         pool = ThreadPoolExecutor(max_workers=len(free), thread_name_prefix="replay")
         results = self.results_path.open("a", encoding="utf-8")
         t0 = time.perf_counter()
 
-        def finish_some() -> None:
-            finished, _ = wait(busy, return_when=FIRST_COMPLETED)
+        def finish_some(stops_seen: int) -> None:
+            """Record the frames that finish next; raise KeyboardInterrupt if more stop
+            signals than ``stops_seen`` have come meanwhile."""
+            finished: set[Future[dict[str, Any]]] = set()
+            while not finished:
+                if len(stops) > stops_seen:
+                    raise KeyboardInterrupt(f"signal {stops[-1]}")
+                finished, _ = wait(busy, timeout=STOP_POLL_S, return_when=FIRST_COMPLETED)
             for fut in finished:
                 free.append(busy.pop(fut))
                 line = fut.result()
@@ -332,19 +351,22 @@ class Replay:
                         progress(summary.frames + summary.skipped, total, summary)
                     continue
                 while not free:
-                    finish_some()
+                    finish_some(0)
+                if stops:  # its KeyboardInterrupt was lost
+                    raise KeyboardInterrupt(f"signal {stops[-1]}")
                 fn = free.pop()
                 busy[pool.submit(fn, src)] = fn
             while busy:
-                finish_some()
+                finish_some(0)
             summary.complete = True
         except KeyboardInterrupt:
             # Stop taking frames; those in flight finish and are written. A second interrupt
             # abandons them: they are not recorded, so the next run simply redoes them.
             summary.interrupted = True
+            seen = len(stops)
             try:
                 while busy:
-                    finish_some()
+                    finish_some(seen)
             except KeyboardInterrupt:
                 pass
         finally:
@@ -451,7 +473,3 @@ def _describe(exc: BaseException) -> str:
 
 def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
-
-
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
