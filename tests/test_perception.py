@@ -48,6 +48,16 @@ def test_cleaning_caps_a_big_object_at_max_points_and_still_drops_its_outliers()
     assert (keep < len(plate)).all()
 
 
+def test_clouds_cleaned_on_threads_are_the_clouds_cleaned_one_by_one() -> None:
+    scene = tabletop_scene(["mug", "box", "bottle", "bowl"], seed=3, distance=0.85)
+    serial = Perception(cloud_threads=1)(scene.frame)
+    threaded = Perception(cloud_threads=2)(scene.frame)
+    assert len(serial.objects) == len(threaded.objects) == 4
+    for a, b in zip(serial.objects, threaded.objects, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)  # each mask draws from its own rng
+        np.testing.assert_array_equal(a.mask, b.mask)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_default_segments_synthetic_tabletops(seed: int) -> None:
     cats = ["mug", "box", "bottle", "bowl", "cup"]

@@ -64,6 +64,21 @@ def test_a_concave_fold_is_a_crease_and_a_convex_one_is_not() -> None:
     assert bend_v[50, 20] < 0.5  # away from the fold, flat (measured 0)
 
 
+def test_the_bend_measured_where_asked_is_the_whole_images_there_and_zero_elsewhere() -> None:
+    fold = np.array([0.0, 0.0, 0.8])
+    a, b = np.array([1.0, 0.0, -1.0]) / np.sqrt(2), np.array([-1.0, 0.0, -1.0]) / np.sqrt(2)
+    pts = organised_points(np.minimum(plane_depth(a, -a @ fold), plane_depth(b, -b @ fold)), CAM)
+    where = np.zeros(pts.shape[:2], dtype=bool)
+    mid = int(CAM.cx)
+    where[:3, :] = True  # the image's top rows: arms reach past the border
+    where[40:60, mid - 10 : mid + 10] = True  # across the fold
+    full = concave_bend(pts, 4, CAM.fx)
+    part = concave_bend(pts, 4, CAM.fx, where=where)
+    np.testing.assert_array_equal(part[where], full[where])
+    assert part[where].max() > 80 and not part[~where].any()
+    assert not concave_bend(pts, 4, CAM.fx, where=np.zeros_like(where)).any()
+
+
 def test_a_depth_step_marks_both_sides_and_missing_depth_does_not() -> None:
     depth = np.full((CAM.height, CAM.width), 0.8)
     depth[:, 100:] = 0.6  # an object 20 cm in front

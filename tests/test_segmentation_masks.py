@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from warpgrasp.pipelines.segmentation.masks import box_of, dilate
+from warpgrasp.pipelines.image_boxes import box_of
+from warpgrasp.pipelines.segmentation.masks import dilate
 from warpgrasp.pipelines.segmentation.proposals import grow_regions
 from warpgrasp.pipelines.segmentation.surface import median_filter
 

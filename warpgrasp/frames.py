@@ -12,6 +12,7 @@ import io
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -264,10 +265,17 @@ class RGBDFrame:
         if not (d > 0).any():
             raise FrameError("depth", "has no valid readings (all zero)")
 
-    @property
+    @cached_property
     def depth_m(self) -> np.ndarray:
-        """Depth in metres (H, W) float32; 0 where there is no reading."""
-        return self.depth.astype(np.float32) * np.float32(self.camera.depth_scale)
+        """Depth in metres (H, W) float32, read-only; 0 where there is no reading. Computed
+        once: perception asks for it dozens of times a frame."""
+        depth = self.depth.astype(np.float32) * np.float32(self.camera.depth_scale)
+        depth.flags.writeable = False
+        return depth
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the cached metric depth (a frame sent to a worker stays its size)."""
+        return {k: v for k, v in self.__dict__.items() if k != "depth_m"}
 
     # --- saved-frame folders --------------------------------------------------------------
     @classmethod

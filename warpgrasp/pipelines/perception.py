@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,8 @@ class PerceptionResult:
 class Perception:
     """Frame -> objects. ``detector`` and ``segmenter`` are optional backends. Without a
     detector, ``default_segmenter`` picks the geometric one: ``"clutter"`` (objects that
-    touch, stack and hide each other) or ``"tabletop"`` (the earlier DBSCAN split)."""
+    touch, stack and hide each other) or ``"tabletop"`` (the earlier DBSCAN split).
+    ``cloud_threads``: how many objects' clouds are cleaned at once."""
 
     def __init__(
         self,
@@ -38,6 +40,7 @@ class Perception:
         tabletop_config: TabletopConfig = TabletopConfig(),
         default_segmenter: str = "clutter",
         clutter_config: ClutterConfig = ClutterConfig(),
+        cloud_threads: int = 2,
     ):
         if default_segmenter not in ("clutter", "tabletop"):
             raise ValueError(f"default_segmenter: {default_segmenter!r} is not clutter or tabletop")
@@ -47,12 +50,12 @@ class Perception:
         self.tabletop_config = tabletop_config
         self.default_segmenter = default_segmenter
         self.clutter_config = clutter_config
+        self.cloud_threads = cloud_threads
 
     def __call__(
         self, frame: RGBDFrame, classes: Sequence[str] | None = None, max_objects: int | None = None
     ) -> PerceptionResult:
         timings: dict[str, float] = {}
-        rng = np.random.default_rng(0)
         t0 = time.perf_counter()
         if self.detector is None:
             seg = (
@@ -62,12 +65,8 @@ class Perception:
             )
             timings["segment_ms"] = (time.perf_counter() - t0) * 1000
             plane = seg.plane
-            objects = []
             usable = usable_depth(frame, self.cloud_config)
-            for mask in seg.masks:
-                obj = mask_to_cloud(frame, mask, self.cloud_config, rng, usable=usable)
-                if obj is not None:
-                    objects.append(obj)
+            objects = self._clouds(frame, list(seg.masks), usable)
         else:
             plane = self._plane(frame)
             timings["plane_ms"] = (time.perf_counter() - t0) * 1000
@@ -84,26 +83,47 @@ class Perception:
                     else []
                 )
             timings["segment_ms"] = (time.perf_counter() - t1) * 1000
-            objects = []
             off_table = self._off_table(frame, plane)
             usable = usable_depth(frame, self.cloud_config)
-            for mask, score, label in zip(masks, dets.scores, dets.labels, strict=True):
-                obj = mask_to_cloud(
-                    frame,
-                    mask & off_table,
-                    self.cloud_config,
-                    rng,
-                    label=label,
-                    score=float(score),
-                    usable=usable,
-                )
-                if obj is not None:
-                    objects.append(obj)
+            objects = self._clouds(
+                frame,
+                [m & off_table for m in masks],
+                usable,
+                [str(x) for x in dets.labels],
+                [float(x) for x in dets.scores],
+            )
         timings["clouds_ms"] = (time.perf_counter() - t0) * 1000 - sum(timings.values())
         objects.sort(key=lambda o: -o.score * o.num_points)
         if max_objects is not None:
             objects = objects[:max_objects]
         return PerceptionResult(objects, plane, timings)
+
+    def _clouds(
+        self,
+        frame: RGBDFrame,
+        masks: list[np.ndarray],
+        usable: np.ndarray,
+        labels: list[str] | None = None,
+        scores: list[float] | None = None,
+    ) -> list[ObjectCloud]:
+        """Each mask's clean cloud (those with too few points left out), on ``cloud_threads``
+        threads: the KD-trees, DBSCAN and the distance transforms release the GIL. Each mask
+        draws from its own generator, so the clouds do not depend on the threads' order."""
+        labels = labels or ["unknown"] * len(masks)
+        scores = scores or [1.0] * len(masks)
+
+        def one(k: int) -> ObjectCloud | None:
+            rng = np.random.default_rng([0, k])
+            return mask_to_cloud(
+                frame, masks[k], self.cloud_config, rng, labels[k], scores[k], usable
+            )
+
+        if self.cloud_threads <= 1 or len(masks) <= 1:
+            clouds = [one(k) for k in range(len(masks))]
+        else:
+            with ThreadPoolExecutor(self.cloud_threads, thread_name_prefix="clouds") as pool:
+                clouds = list(pool.map(one, range(len(masks))))
+        return [c for c in clouds if c is not None]
 
     def _plane(self, frame: RGBDFrame) -> SupportPlane | None:
         depth = frame.depth_m

@@ -127,7 +127,9 @@ def _segment(
         smooth = organised_points(depth, frame.camera, offset=(box[0].start, box[1].start))
         step = pixel_baseline(smooth[..., 2][area[box]], frame.camera, config.crease_baseline_m)
         cuts[box] = depth_steps(smooth, config.step_relative, config.step_min_m)
-        cuts[box] |= concave_bend(smooth, step, frame.camera.fx) > config.crease_deg
+        # the bend only where objects are: cuts elsewhere are never read (seed_regions)
+        bend = concave_bend(smooth, step, frame.camera.fx, where=area[box])
+        cuts[box] |= bend > config.crease_deg
     min_px = round(config.merge.min_object_px * px * px)
     labels = seed_regions(area, cuts, min_px // 3, max(1, round(config.seed_erode_px * px)))
     missing = frame.depth == 0

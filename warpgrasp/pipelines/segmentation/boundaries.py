@@ -37,7 +37,13 @@ def depth_steps(points: np.ndarray, relative_jump: float, min_jump_m: float) -> 
     return out
 
 
-def concave_bend(points: np.ndarray, step: int, fx: float, max_stretch: float = 3.0) -> np.ndarray:
+def concave_bend(
+    points: np.ndarray,
+    step: int,
+    fx: float,
+    max_stretch: float = 3.0,
+    where: np.ndarray | None = None,
+) -> np.ndarray:
     """The sharpest concave bend through each pixel (H, W) in degrees, 0 where convex or flat.
     For each of four image directions, the points A, B, C at -step, 0, +step pixels: the bend
     is 180° minus the angle ABC, concave when B lies farther from the camera than the chord AC.
@@ -45,23 +51,37 @@ def concave_bend(points: np.ndarray, step: int, fx: float, max_stretch: float = 
     A direction whose arm BA or BC is over ``max_stretch`` times the surface a pixel step spans
     at B's depth (``fx``: focal length in pixels) crosses a depth discontinuity, not a fold:
     it gives no bend, or every pixel within ``step`` of a silhouette would read as a crease
-    (the step cue marks the silhouette itself)."""
-    points = points.astype(np.float32)  # (H, W, 3); float32 halves the memory traffic
-    best = np.zeros(points.shape[:2], dtype=np.float32)
-    ray = points / np.sqrt(np.einsum("hwc,hwc->hw", points, points))[..., None]
+    (the step cue marks the silhouette itself).
+
+    ``where`` (H, W) bool: the pixels to measure (0 elsewhere). The segmenter needs the bend
+    only on the objects, a tenth to two fifths of the box around them on the real frames."""
+    h, w = points.shape[:2]
+    rows, cols = np.nonzero(np.ones((h, w), dtype=bool) if where is None else where)
+    best = np.zeros((h, w), dtype=np.float32)
+    if len(rows) == 0:
+        return best
+    # float32 halves the memory traffic; NaN padding: an arm past the border has no point
+    pad = step
+    padded = np.pad(points.astype(np.float32), ((pad, pad), (pad, pad), (0, 0)),
+                    constant_values=np.nan)  # fmt: skip
+    rows, cols = rows + pad, cols + pad
+    b = padded[rows, cols]  # (P, 3)
+    ray = b / np.sqrt(np.einsum("pc,pc->p", b, b))[:, None]
+    out = np.zeros(len(rows), dtype=np.float32)
     for dy, dx in DIRECTIONS:
         s = step if dy == 0 or dx == 0 else max(1, round(step / np.sqrt(2)))
-        span = s * np.hypot(dy, dx) * points[..., 2] / fx  # (H, W) metres a flat arm spans
+        span = s * np.hypot(dy, dx) * b[:, 2] / fx  # (P,) metres a flat arm spans
         limit = (max_stretch * span) ** 2
-        a = _shift(points, -dy * s, -dx * s)
-        c = _shift(points, dy * s, dx * s)
-        ba, bc = a - points, c - points
-        la, lc = np.einsum("hwc,hwc->hw", ba, ba), np.einsum("hwc,hwc->hw", bc, bc)
+        a = padded[rows - dy * s, cols - dx * s]
+        c = padded[rows + dy * s, cols + dx * s]
+        ba, bc = a - b, c - b
+        la, lc = np.einsum("pc,pc->p", ba, ba), np.einsum("pc,pc->p", bc, bc)
         with np.errstate(invalid="ignore", divide="ignore"):
-            cos = np.einsum("hwc,hwc->hw", ba, bc) / np.sqrt(la * lc)
+            cos = np.einsum("pc,pc->p", ba, bc) / np.sqrt(la * lc)
             bend = 180.0 - np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-            concave = np.einsum("hwc,hwc->hw", points - 0.5 * (a + c), ray) > 0
+            concave = np.einsum("pc,pc->p", b - 0.5 * (a + c), ray) > 0
             on_surface = (la <= limit) & (lc <= limit)
         bend = np.where(concave & on_surface & np.isfinite(bend), bend, 0.0)
-        np.maximum(best, bend, out=best)
+        np.maximum(out, bend, out=out)
+    best[rows - pad, cols - pad] = out
     return best

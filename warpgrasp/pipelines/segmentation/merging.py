@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .masks import box_of, dilate
+from ..image_boxes import box_of
+from .masks import dilate
 from .proposals import renumber
 
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .masks import box_of, dilate
+from ..image_boxes import box_of
+from .masks import dilate
 from .merging import chromaticity
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from .masks import box_of
+from ..image_boxes import box_of
 
 
 def seed_regions(

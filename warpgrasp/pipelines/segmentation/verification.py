@@ -13,8 +13,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ...frames import RGBDFrame
+from ..image_boxes import widen
 from ..tabletop import TabletopConfig, base_out_of_view, colour_contrast
-from .masks import widen
 from .support import WorkSurface
 
 
