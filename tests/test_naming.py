@@ -92,6 +92,26 @@ def test_a_near_tie_is_decided_by_the_refined_fits(stage, monkeypatch) -> None:
     assert out.label == "can"
 
 
+def test_every_quick_fit_close_to_the_best_gets_a_full_fit(stage, monkeypatch) -> None:
+    # as a real bottle's quick fit came third, 1.13x the best: its full fit named it
+    script = {("mug", "quick"): 1.0, ("can", "quick"): 1.1, ("box", "quick"): 1.2}
+    script |= {("mug", "refine"): 1.5, ("can", "refine"): 1.6, ("box", "refine"): 0.9}
+    (out,), fits = run(stage, monkeypatch, script, [object_of_size(*MUG_SIZED)])
+    assert sorted(c for c, k in fits.calls if k == "refine") == ["box", "can", "mug"]
+    assert out.label == "box"
+
+
+def test_the_run_off_takes_the_best_finalists_and_stops_at_the_cap() -> None:
+    naming = NamingConfig(runoff_ratio=1.25, max_finalists=3)
+    quick = {"mug": 1.0e-3, "can": 1.1e-3, "box": 1.2e-3, "bowl": 1.24e-3, "plate": 2.0e-3}
+    assert shape_stage.finalists_of(quick, naming) == ["mug", "can", "box"]
+    assert shape_stage.finalists_of(quick, NamingConfig(runoff_ratio=None)) == ["mug", "can"]
+    far = {"mug": 1.0e-3, "can": 1.4e-3, "box": 3.0e-3}  # within clear_ratio, not the run-off
+    assert shape_stage.finalists_of(far, naming) == ["mug", "can"]
+    assert shape_stage.finalists_of({"mug": 1.0e-3, "can": 1.6e-3}, naming) == ["mug"]
+    assert shape_stage.finalists_of({}, naming) == []
+
+
 def test_a_poor_fit_searches_again_and_is_unknown_only_if_still_poor(stage, monkeypatch) -> None:
     script = {("mug", "quick"): 4.0, ("can", "quick"): 4.5, ("box", "quick"): 8.0}
     script |= {("mug", "refine"): 4.2, ("can", "refine"): 4.4, ("mug", "search"): 2.0}

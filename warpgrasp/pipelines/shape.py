@@ -95,6 +95,10 @@ class NamingConfig:
     ratio_margin: float = 0.1
     finalists: int = 2  # candidates that get a full fit
     clear_ratio: float = 1.5  # runner-up's quick fit this much worse: only the best is refined
+    # ... and every other candidate whose quick fit is within this ratio of the best, up to
+    # max_finalists: quick fits this close do not order the categories (None: no more)
+    runoff_ratio: float | None = 1.25
+    max_finalists: int = 4
     retry_poor_fits: bool = True  # a refined fit above unknown_above_mm searches again
     # ... unless it is this far off: no search brought one above 8 mm under 7.7 (measured on
     # the annotated real frames: rescued fits came from 3.6-4.7 mm; out-of-category objects
@@ -133,6 +137,26 @@ def ruled_out_by_shape(
     if obj.hidden <= IN_VIEW_HIDDEN and round_footprint_ruled_out(obj.points, up):
         out |= ROUND
     return out
+
+
+def finalists_of(quick_m: dict[str, float], naming: NamingConfig) -> list[str]:
+    """The categories whose quick fits (mean observed distance, m) earn a full fit, best
+    first: the best alone when the runner-up is ``clear_ratio`` behind; else the best
+    ``finalists``, and any other within ``runoff_ratio`` of the best, up to ``max_finalists``.
+    (Measured on the annotated real frames, four draws of their clouds: a bottle's quick fit
+    ranged 3.65-4.07 mm, a box's 3.53-4.18, and ranked third once; its full fit, 2.65 mm, was
+    then never run, and the box named it.)"""
+    ranked = sorted(quick_m, key=lambda c: (quick_m[c], c))
+    if not ranked:
+        return []
+    best = quick_m[ranked[0]]
+    if len(ranked) > 1 and quick_m[ranked[1]] > naming.clear_ratio * best:
+        return ranked[:1]  # a clear winner needs no run-off
+    keep = naming.finalists
+    if naming.runoff_ratio is not None:
+        close = sum(quick_m[c] <= naming.runoff_ratio * best for c in ranked)
+        keep = max(keep, min(close, naming.max_finalists))
+    return ranked[:keep]
 
 
 class ShapeStage:
@@ -263,13 +287,8 @@ class ShapeStage:
         shortlisted = list(dict.fromkeys(i for i, _ in shortlist))
         finalists: list[tuple[int, str]] = list(named)
         for i in shortlisted:
-            ranked = sorted(
-                (quick_fits[(i, c)].observed_chamfer_m, c) for j, c in shortlist if j == i
-            )
-            # a clear winner needs no run-off
-            clear = len(ranked) > 1 and ranked[1][0] > self.naming.clear_ratio * ranked[0][0]
-            keep = 1 if clear else self.naming.finalists
-            finalists += [(i, c) for _, c in ranked[:keep]]
+            quick_m = {c: quick_fits[(i, c)].observed_chamfer_m for j, c in shortlist if j == i}
+            finalists += [(i, c) for c in finalists_of(quick_m, self.naming)]
         # the full fits refine the quick ones (same model, same cloud) instead of searching again
         full_fits = self._fit_groups(finalists, objects, up, full, quick_fits, refine)
         # a refined fit that still explains the cloud poorly gets a full search before the
