@@ -109,8 +109,10 @@ class Perception:
         """Each mask's clean cloud (those with too few points left out), on ``cloud_threads``
         threads: the KD-trees, DBSCAN and the distance transforms release the GIL. Each mask
         draws from its own generator, so the clouds do not depend on the threads' order."""
-        labels = labels or ["unknown"] * len(masks)
-        scores = scores or [1.0] * len(masks)
+        labels = ["unknown"] * len(masks) if labels is None else labels
+        scores = [1.0] * len(masks) if scores is None else scores
+        if not len(masks) == len(labels) == len(scores):
+            raise ValueError(f"{len(masks)} masks for {len(labels)} labels, {len(scores)} scores")
 
         def one(k: int) -> ObjectCloud | None:
             rng = np.random.default_rng([0, k])
