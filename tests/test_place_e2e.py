@@ -174,7 +174,9 @@ def test_a_placement_demonstrated_on_one_frame_transfers_to_other_instances(tmp_
             "mug",
             "user",
         )
-        assert recorded["self_error_mm"] < 5 and "warning" not in recorded  # measured 2.2 mm
+        # the best of three fresh searches: 1.1-4.2 mm over five draws of the clouds
+        assert recorded["self_error_mm"] < 5 and "warning" not in recorded
+        assert len(recorded["self_errors_mm"]) == 3
         assert recorded["on_rod"] is False  # a bowl sits on a mug's rim, not on its handle
         names = {d["name"]: d["source"] for d in client.place_demonstrations()}
         assert names["mine"] == "user" and names["bowl_on_mug"] == "bundled"
@@ -254,7 +256,8 @@ def test_a_placement_recorded_from_a_frame_of_the_placement_itself():
     of 2026-12-17 (same code, same frame: that CPU's rounding gives other fits, and the
     refinement then lifts the bowl 13 mm out of the fitted mug, whose top the bowl hides). The
     bowl hides the mug's top, so the mug is fitted poorly and the recording says so: its
-    self-error (11.3 mm) is over the warning threshold (a bowl recorded this way was put 65 mm
+    self-error (the best of three fresh searches: 5.4-6.9 mm over three draws of the clouds;
+    the median 8.1-8.7) is over the warning threshold (a bowl recorded this way was put 65 mm
     low on another mug; recorded from the frame before with its motion, 2.2 mm and on the
     rim: the tests above)."""
     from warpgrasp.pipelines.factory import build_pipeline, bundled_models

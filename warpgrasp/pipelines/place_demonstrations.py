@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 # measured 2.2 mm for a rendered bowl set on a mug by its motion, 11.3 mm for one recorded
 # from a frame of it resting there (the bowl hides the mug's top, and the mug is fitted badly)
 SELF_ERROR_WARN_MM = 5.0
+SELF_CHECK_SEEDS = (1, 2, 3)  # the independent searches a recording is checked by
 PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
 # a placement whose contact lies this much on one rod hangs on it (the bundled mug on its
 # tree: 28 of 100 contact points within 1.5 cm of the branch's axis, the rest on the post)
@@ -131,19 +132,21 @@ def record_place_demonstration(
     # the paper's check of a demonstration: predict it back from a second, independent
     # search for both objects (perception, naming and fits again, another seed; refitting the
     # same clouds from the first names measured 2.7 mm where this gives 11.3 for a bowl hiding
-    # its mug's top: the independent search is what finds a frame that pins nothing down)
-    again = fit_pair(pipeline, frame, child_cat, parent_cat, pair.child_id, pair.parent_id, seed=1)
-    assert again.child.fit is not None and again.parent.fit is not None
-    back = transfer_placement(
-        demo, again.child.fit.completed, again.child.fit.pose, again.parent.fit.completed,
-        again.parent.fit.pose, again.parent.fit.mode == "upright",  # as /v1/place predicts
-    )  # fmt: skip
-    # where the child in the frame would go, by the second fits, against where it was put
-    predicted = c_fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]
+    # its mug's top: the independent search is what finds a frame that pins nothing down).
+    # One search is a noisy check: for a rendered bowl recorded onto its mug (the e2e test),
+    # five draws of the same clouds gave 1.1-9.7 mm a search. The best of three searches is
+    # kept: a frame that pins the placement down is reproduced by one of them (1.1-4.2 mm on
+    # those five draws; medians 2.8-6.7), one that does not by none (the bowl set on the mug,
+    # hiding its top: 5.4-6.9 mm on three draws, medians 8.1-8.7).
+    errors = [
+        _self_error(pipeline, frame, demo, c_fit, wanted, child_cat, parent_cat, pair, seed)
+        for seed in SELF_CHECK_SEEDS
+    ]
     demo.metadata.update(
         {
             "source": "user",
-            "self_error_mm": round(surface_gap_m(predicted, wanted) * 1000, 2),
+            "self_error_mm": round(min(errors) * 1000, 2),
+            "self_errors_mm": [round(e * 1000, 2) for e in errors],
             "frame_id": frame.frame_id,
             "child_id": pair.child_id,
             "parent_id": pair.parent_id,
@@ -161,6 +164,30 @@ def record_place_demonstration(
             "with the motion, is usually better"
         )
     return demo
+
+
+def _self_error(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    demo: PlaceDemonstration,
+    c_fit: Any,
+    wanted: np.ndarray,
+    child_cat: str,
+    parent_cat: str,
+    pair: Any,
+    seed: int,
+) -> float:
+    """How far (m) the demonstration, predicted back from a fresh search of both objects
+    (``seed``), puts the frame's child from where it was placed."""
+    again = fit_pair(pipeline, frame, child_cat, parent_cat, pair.child_id, pair.parent_id, seed)
+    assert again.child.fit is not None and again.parent.fit is not None
+    back = transfer_placement(
+        demo, again.child.fit.completed, again.child.fit.pose, again.parent.fit.completed,
+        again.parent.fit.pose, again.parent.fit.mode == "upright",  # as /v1/place predicts
+    )  # fmt: skip
+    # where the child in the frame would go, by the second fits, against where it was put
+    predicted = c_fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]
+    return float(surface_gap_m(predicted, wanted))
 
 
 def _pre_place(value: Any, move: np.ndarray, to_camera: np.ndarray) -> np.ndarray:
