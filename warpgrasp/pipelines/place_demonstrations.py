@@ -23,15 +23,16 @@ from ..models.placing.demonstration import (
 from ..models.placing.rods import Rod, find_rods, rod_touched
 from ..models.placing.selection import surface_gap_m
 from .demonstrations import DemonstrationStore
-from .placement import PlacementError, categories, fit_pair, rod_cloud
+from .placement import FittedPair, PlacementError, categories, fit_pair, rod_cloud
 from .shape import ShapedObject
 
 if TYPE_CHECKING:
     from .predict import Pipeline
 
 # a recording whose second fits predict it back worse than this is kept, with a warning:
-# measured 2.2 mm for a rendered bowl set on a mug by its motion, 11.3 mm for one recorded
-# from a frame of it resting there (the bowl hides the mug's top, and the mug is fitted badly)
+# the best of SELF_CHECK_SEEDS' searches: 1.1-4.2 mm for a rendered bowl set on a mug by its
+# motion, 5.4-6.9 mm for one recorded from a frame of it resting there (the bowl hides the
+# mug's top, and the mug is fitted badly); see record_place_demonstration
 SELF_ERROR_WARN_MM = 5.0
 SELF_CHECK_SEEDS = (1, 2, 3)  # the independent searches a recording is checked by
 PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
@@ -139,7 +140,7 @@ def record_place_demonstration(
     # those five draws; medians 2.8-6.7), one that does not by none (the bowl set on the mug,
     # hiding its top: 5.4-6.9 mm on three draws, medians 8.1-8.7).
     errors = [
-        _self_error(pipeline, frame, demo, c_fit, wanted, child_cat, parent_cat, pair, seed)
+        _self_error(pipeline, frame, demo, wanted, child_cat, parent_cat, pair, seed)
         for seed in SELF_CHECK_SEEDS
     ]
     demo.metadata.update(
@@ -170,15 +171,16 @@ def _self_error(
     pipeline: Pipeline,
     frame: RGBDFrame,
     demo: PlaceDemonstration,
-    c_fit: Any,
     wanted: np.ndarray,
     child_cat: str,
     parent_cat: str,
-    pair: Any,
+    pair: FittedPair,
     seed: int,
 ) -> float:
     """How far (m) the demonstration, predicted back from a fresh search of both objects
-    (``seed``), puts the frame's child from where it was placed."""
+    (``seed``), puts the frame's child (``pair``'s first fit) from ``wanted``, where it was
+    placed."""
+    assert pair.child.fit is not None
     again = fit_pair(pipeline, frame, child_cat, parent_cat, pair.child_id, pair.parent_id, seed)
     assert again.child.fit is not None and again.parent.fit is not None
     back = transfer_placement(
@@ -186,7 +188,7 @@ def _self_error(
         again.parent.fit.pose, again.parent.fit.mode == "upright",  # as /v1/place predicts
     )  # fmt: skip
     # where the child in the frame would go, by the second fits, against where it was put
-    predicted = c_fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]
+    predicted = pair.child.fit.completed @ back.motion[:3, :3].T + back.motion[:3, 3]
     return float(surface_gap_m(predicted, wanted))
 
 
