@@ -10,6 +10,8 @@ touching objects). Its parts, in order:
 - ``stacking``: an object standing on another, left joined to it, split at its support face;
 - ``verification``: only what stands on the table, or rests on what does, is an object;
 - ``occlusion``: the pieces of one object that another hides the middle of, joined;
+- ``rims``: the table a mask spreads onto at its outline (a stereo camera's fattened edges),
+  given back by colour;
 - ``metrics``: the unseen-object segmentation protocol, for the benchmarks and tests;
 - ``masks``: mask operations done in the box around a mask (the whole image's result).
 """
@@ -26,6 +28,7 @@ from .boundaries import concave_bend, depth_steps
 from .merging import MergeConfig, join_flat_bases, merge_parts, relabel_like
 from .occlusion import OcclusionConfig, join_occluded
 from .proposals import fill_enclosed, grow_regions, seed_regions
+from .rims import RimConfig, trim_table_rims
 from .stacking import StackingConfig, split_stacked
 from .support import find_work_surface
 from .surface import organised_points, pixel_baseline, smooth_depth
@@ -39,6 +42,7 @@ class ClutterConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
     stacking: StackingConfig = field(default_factory=StackingConfig)
+    rims: RimConfig | None = field(default_factory=RimConfig)  # None: masks keep their rims
     smooth_px: int = 5  # median window before the boundary cues
     crease_baseline_m: float = 0.01  # the bend is measured over this much surface
     crease_deg: float = 35.0  # a concave bend sharper than this separates two objects
@@ -158,6 +162,8 @@ def _segment(
     labels = split_stacked(labels, height, surface.planar, config.stacking, px)
     masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)
     masks = join_occluded(masks, raw, height, surface.planar, frame.color, config.occlusion)
+    if config.rims is not None:
+        masks = trim_table_rims(masks, frame.color, height, surface.noise_floor, config.rims, px)
     # objects lying flat, found by colour as the tabletop segmenter finds them
     valid = np.flatnonzero(np.isfinite(height.ravel()))
     flat = flat_objects(
