@@ -32,7 +32,10 @@ if TYPE_CHECKING:
 # a recording whose second fits predict it back worse than this is kept, with a warning:
 # the best of SELF_CHECK_SEEDS' searches: 1.1-4.2 mm for a rendered bowl set on a mug by its
 # motion, 5.4-6.9 mm for one recorded from a frame of it resting there (the bowl hides the
-# mug's top, and the mug is fitted badly); see record_place_demonstration
+# mug's top, and the mug is fitted badly); see record_place_demonstration. Since masks give
+# the table at their rims back (segmentation/rims.py) the two overlap: 1.6-6.1 mm over five
+# draws of the clouds against 3.4-4.3 over three. A known defect, kept as a strict xfail
+# (tests/test_place_e2e.py): this check warns on some good recordings and misses that one.
 SELF_ERROR_WARN_MM = 5.0
 SELF_CHECK_SEEDS = (1, 2, 3)  # the independent searches a recording is checked by
 PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
