@@ -17,6 +17,7 @@ def clouds() -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("beta", [0.03, 0.5])
 def test_full_rank_matches_pycpd(clouds, beta: float) -> None:
     pycpd = pytest.importorskip("pycpd")

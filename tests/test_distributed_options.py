@@ -75,6 +75,7 @@ def test_the_deployment_runs_one_frame_per_replica_behind_a_bounded_queue() -> N
     assert (scaling.min_replicas, scaling.max_replicas) == (1, 4)
 
 
+@pytest.mark.slow
 def test_a_replay_on_processors_records_their_lines_and_their_failures(tmp_path) -> None:
     """Processors stand where Ray actors do: each line they return is written once, a frame a
     processor could not run (a dead worker) is an error line, and the batch goes on."""

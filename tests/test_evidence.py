@@ -34,6 +34,7 @@ def seen_from_above(category: str, seed: int, elevation_deg: float) -> tuple[np.
     return pts - camera, float(camera[2] - mesh.bounds[0, 2])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("category", ["bowl", "open_box", "can", "box", "bottle"])
 def test_the_inside_of_an_open_object_is_seen_and_a_closed_one_shows_none(category) -> None:
     """At 45 degrees down, measured over six held-out instances each: bowls 0.70-0.77, open
@@ -100,6 +101,7 @@ class Recorder:
         return [SimpleNamespace(observed_chamfer_m=0.009) for _ in fitters]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("category", "ruled_out"), [("bowl", {"can", "box", "bottle"}), ("can", set())]
 )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from warpgrasp.models.shape.free_space import FreeSpaceBatch
@@ -16,6 +17,7 @@ def _penalty_mm(free, points: np.ndarray) -> np.ndarray:
     return 1000.0 * batch.penalty(pts, torch.zeros(1, dtype=torch.long))[0].sqrt().numpy()
 
 
+@pytest.mark.slow
 def test_an_objects_own_points_are_allowed_and_points_seen_past_are_not() -> None:
     scene = tabletop_scene(["box"], seed=3, distance=0.7)
     res = Perception()(scene.frame)
@@ -47,6 +49,7 @@ def test_what_the_camera_did_not_see_is_allowed() -> None:
     assert np.isfinite(_penalty_mm(free, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))).all()
 
 
+@pytest.mark.slow
 def test_a_batch_reads_each_clouds_own_crop_and_none_means_no_penalty() -> None:
     scene = tabletop_scene(["box", "bottle"], seed=5, distance=0.75)
     objs = Perception()(scene.frame).objects
@@ -60,6 +63,7 @@ def test_a_batch_reads_each_clouds_own_crop_and_none_means_no_penalty() -> None:
     assert float(got[2].median()) > 5.0  # a's points where b's view saw past b
 
 
+@pytest.mark.slow
 def test_pairs_that_share_a_clouds_free_space_read_it_as_their_own_copy_would() -> None:
     """Naming gives one cloud's free space to every category tried on it: the batch keeps one
     crop for them, and each pair reads exactly what it would from a crop of its own."""
@@ -100,6 +104,7 @@ def test_the_penalty_is_the_bilinear_pixel_distance_in_metres() -> None:
     np.testing.assert_allclose(got_m, want_m, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_the_shape_benchs_rendered_view_sees_the_mug_where_it_is_and_the_wall_past_it() -> None:
     """bench/shape_fit's real-mug views: the cloud on the mug's surface, the whole mug inside
     the pixels its free space allows, the same mug moved past its silhouette not, and ``up``

@@ -111,6 +111,7 @@ def test_every_bundled_category_has_demonstrations() -> None:
             assert len(demos) >= 4  # rotated copies about the axis
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("category", ["mug", "bottle", "cup"])
 def test_transfer_to_held_out_instances_lands_on_the_surface(category: str) -> None:
     model = load_model(category)
@@ -181,6 +182,7 @@ def test_stage_filters_collisions_and_ranks() -> None:
     assert {"straddle", "fit", "clearance"} <= set(free[0].parts)
 
 
+@pytest.mark.slow
 def test_a_grasp_whose_way_in_is_blocked_is_dropped_though_its_final_pose_is_clear() -> None:
     """Points where the palm passes 10 cm before the grasp (a shelf, another object's top)
     and nowhere near the gripper at the grasp itself: only the approach-path check can see
@@ -221,6 +223,7 @@ def test_fallback_gives_antipodal_grasps_on_a_box_cloud() -> None:
     assert len(held_points(pts, top.pose, ROBOTIQ_2F85)) > 20
 
 
+@pytest.mark.slow
 def test_when_every_transferred_grasp_is_blocked_the_fallback_still_grasps() -> None:
     model = load_model("cup")
     _, pts = _table_scene_object("cup")
@@ -287,6 +290,7 @@ def test_a_grasp_whose_palm_meets_the_object_backs_off_along_its_approach() -> N
     assert stage._back_off_palm(clear, pts, 0.004) is clear
 
 
+@pytest.mark.slow
 def test_an_object_fitted_as_the_wrong_category_still_gets_a_grasp_from_what_was_seen() -> None:
     """A cup fitted with the bowl model: the bowl's rim grasps and its wide completed shape
     give nothing feasible, so the grasps come from the observed cloud."""
@@ -318,6 +322,7 @@ def test_a_grasp_into_the_table_backs_off_until_the_fingertips_clear_it() -> Non
     assert stage._lifted_off_table(Candidate(deep, 0.03, "plate.rim"), up, 0.0) is None
 
 
+@pytest.mark.slow
 def test_a_gripper_from_a_yaml_or_json_file_drives_the_pipeline(tmp_path: Path) -> None:
     import json
 

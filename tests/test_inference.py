@@ -90,6 +90,7 @@ def test_observed_distances_are_exact_in_order(count: int) -> None:
         np.testing.assert_allclose(d, cdist(observed, model).min(1), rtol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["upright", "so3"])
 def test_known_instance_is_fitted_back(mug_model, mode: str) -> None:
     rng = np.random.default_rng(7)
@@ -111,6 +112,7 @@ def test_known_instance_is_fitted_back(mug_model, mode: str) -> None:
     assert fit.vertices.shape == (mug_model.num_vertices, 3)
 
 
+@pytest.mark.slow
 def test_partial_view_of_held_out_mug_is_completed(mug_model) -> None:
     rng = np.random.default_rng(11)
     mesh = procedural.generate("mug", procedural.HELD_OUT_SEED_START + 5)
@@ -122,6 +124,7 @@ def test_partial_view_of_held_out_mug_is_completed(mug_model) -> None:
     np.testing.assert_allclose(fit.extents, mesh.extents, atol=0.015)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["upright", "so3"])
 def test_refining_a_quick_fit_keeps_its_pose_and_improves_it(mug_model, mode: str) -> None:
     from warpgrasp.pipelines.shape import QUICK_FIT
@@ -142,6 +145,7 @@ def test_refining_a_quick_fit_keeps_its_pose_and_improves_it(mug_model, mode: st
         fitter.fit_many([cloud, cloud], up, init=[quick])
 
 
+@pytest.mark.slow
 def test_fit_is_deterministic_per_seed(mug_model) -> None:
     rng = np.random.default_rng(2)
     cloud = procedural.partial_view(procedural.generate("mug", 10_001), 800, rng)
@@ -151,6 +155,7 @@ def test_fit_is_deterministic_per_seed(mug_model) -> None:
     np.testing.assert_array_equal(a.latent, b.latent)
 
 
+@pytest.mark.slow
 def test_one_batch_over_several_models_fits_each_pair_as_alone() -> None:
     """Naming fits every plausible category to every object in one optimisation; each pair
     comes out as it would alone (per-pair seeds, per-model subsamples). Not to the bit: BLAS
@@ -185,6 +190,7 @@ def test_one_batch_over_several_models_fits_each_pair_as_alone() -> None:
         fit_batch([mug], clouds, up, cfg)
 
 
+@pytest.mark.slow
 def test_a_category_far_behind_its_rivals_stops_early_and_the_winner_is_unchanged() -> None:
     """Naming races the categories tried on one object: a pair far behind its cloud's best at a
     halving stops there with its fit so far; the other pairs run on as without the race."""
@@ -230,6 +236,7 @@ def _model_tilt_deg(fit, up: np.ndarray) -> float:
         ("upright", 3.0, 14.2),
     ],
 )
+@pytest.mark.slow
 def test_up_constrained_modes_keep_the_model_upright(
     mug_model, mode: str, limit_true: float, limit_flipped: float
 ) -> None:
@@ -289,6 +296,7 @@ REAL = [
 TOLERANCE_MM = {"bottle_in_box_1": 3.5}
 
 
+@pytest.mark.slow
 @pytest.mark.shared_data
 @pytest.mark.parametrize(("scene", "key", "category", "mode"), REAL)
 def test_real_clouds_are_explained(

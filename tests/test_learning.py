@@ -36,6 +36,7 @@ def cup_model():
     return learn_shape_model(meshes, "cup", FAST)
 
 
+@pytest.mark.slow
 def test_learned_model_layout(cup_model) -> None:
     m = cup_model
     assert m.num_components == 4
@@ -47,6 +48,7 @@ def test_learned_model_layout(cup_model) -> None:
     assert np.all(np.diff(m.explained_variance) <= 1e-12)  # sorted, largest first
 
 
+@pytest.mark.slow
 def test_learned_model_reconstructs_a_held_out_instance(cup_model) -> None:
     held_out = procedural.generate("cup", procedural.HELD_OUT_SEED_START)
     full = sample_surface(held_out, 3000, seed=0)
@@ -59,6 +61,7 @@ def test_learned_model_reconstructs_a_held_out_instance(cup_model) -> None:
     assert chamfer_mm(fit.completed, full) < 0.6 * chamfer_mm(mean_shape, full)
 
 
+@pytest.mark.slow
 def test_canonical_selection() -> None:
     # three near-identical cups and one large bowl
     clouds = [sample_surface(procedural.generate("cup", s), 300, seed=s) for s in range(3)]

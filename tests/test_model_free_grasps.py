@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 
 import numpy as np
+import pytest
 import trimesh
 
 from warpgrasp.models.grasping.collision import colliding_points
@@ -117,6 +118,7 @@ def test_a_hidden_back_counts_as_deep_as_the_object_is_wide() -> None:
     assert seen and seen[0][2] == "top" and seen[0][1] < 0.065
 
 
+@pytest.mark.slow
 def test_an_object_without_grasps_says_why() -> None:
     """Too wide: the message gives the span and the stroke. Blocked: a 5 cm box walled in
     on every side by points as tall as it is."""

@@ -48,6 +48,7 @@ def test_cleaning_caps_a_big_object_at_max_points_and_still_drops_its_outliers()
     assert (keep < len(plate)).all()
 
 
+@pytest.mark.slow
 def test_clouds_cleaned_on_threads_are_the_clouds_cleaned_one_by_one() -> None:
     scene = tabletop_scene(["mug", "box", "bottle", "bowl"], seed=3, distance=0.85)
     serial = Perception(cloud_threads=1)(scene.frame)
@@ -58,6 +59,7 @@ def test_clouds_cleaned_on_threads_are_the_clouds_cleaned_one_by_one() -> None:
         np.testing.assert_array_equal(a.mask, b.mask)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_default_segments_synthetic_tabletops(seed: int) -> None:
     cats = ["mug", "box", "bottle", "bowl", "cup"]
@@ -73,6 +75,7 @@ def test_default_segments_synthetic_tabletops(seed: int) -> None:
         assert best > 0.8, (k, cats[k], best)
 
 
+@pytest.mark.slow
 def test_default_on_1280x720() -> None:
     from warpgrasp.synthetic import D435_1280
 
@@ -81,6 +84,7 @@ def test_default_on_1280x720() -> None:
     assert len(res.objects) == 3
 
 
+@pytest.mark.slow
 def test_max_objects_and_empty_table() -> None:
     scene = tabletop_scene(["mug", "box", "cup"], seed=4)
     assert len(Perception()(scene.frame, max_objects=2).objects) == 2
@@ -89,6 +93,7 @@ def test_max_objects_and_empty_table() -> None:
 
 
 @pytest.mark.shared_data
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "count"), [("tabletop_00", 10), ("tabletop_04", 4), ("tabletop_07", 5)]
 )
@@ -109,6 +114,7 @@ def _crop_bottom(frame: RGBDFrame, rows: int) -> RGBDFrame:
     return RGBDFrame(frame.color[:h].copy(), frame.depth[:h].copy(), camera, frame.frame_id)
 
 
+@pytest.mark.slow
 def test_an_object_cut_by_the_image_edge_is_kept_and_a_floating_one_is_not() -> None:
     """A tall box whose base is below the image's bottom edge still stands on the table: the
     table under it is out of view. The same box floating 15 cm up (held by a hand, an arm

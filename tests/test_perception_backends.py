@@ -64,6 +64,7 @@ def object_pixels(scene, obj) -> np.ndarray:
     return scene.masks[v, u]
 
 
+@pytest.mark.slow
 def test_each_detection_becomes_its_object_with_label_and_score(scene) -> None:
     boxes = truth_boxes(scene)
     det = FakeDetector(Detections(boxes, np.array([0.9, 0.8, 0.7]), ["mug", "box", "bowl"]))

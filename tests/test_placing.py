@@ -43,6 +43,7 @@ def mug_on_bowl_parts():
     return bowl, mug, pose, demo
 
 
+@pytest.mark.slow
 def test_transfer_follows_the_parent_and_ignores_where_the_child_was(mug_on_bowl_parts):
     bowl, mug, demo_pose, demo = mug_on_bowl_parts
     rng = np.random.default_rng(0)
@@ -63,6 +64,7 @@ def test_transfer_follows_the_parent_and_ignores_where_the_child_was(mug_on_bowl
         assert np.allclose(pred.pre_place[:3, 3] - pred.pose[:3, 3], [0, 0, 0.06], atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [0.8, 1.3])
 def test_a_resized_child_is_refined_to_rest_on_the_parent(mug_on_bowl_parts, size):
     """Metric offsets leave a resized bowl off where it would rest on the mug's rim (measured:
@@ -159,6 +161,7 @@ def _bowl_on_mug_at(bowl, mug, shift, name: str, latent=None) -> PlaceDemonstrat
     )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_of_several_demonstrations_the_one_that_predicts_the_others_is_chosen():
     """Four demonstrations of a bowl on a mug: three centred within 2 mm (two bowl shapes),
     one 3 cm off to the side. The odd one predicts every other 3 cm off; each centred one

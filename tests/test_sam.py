@@ -43,6 +43,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_architecture_is_read_back_from_the_checkpoint(tiny_checkpoint: Path) -> None:
     state = torch.load(tiny_checkpoint, weights_only=True)
     assert infer_architecture(state) == TINY

@@ -253,6 +253,7 @@ def test_rendered_clutter_beats_the_tabletop_segmenter() -> None:
     assert f_new > f_old + 0.15, (f_new, f_old)  # the tabletop segmenter's: 0.684
 
 
+@pytest.mark.slow
 def test_a_wide_frame_is_segmented_at_every_second_pixel_and_masks_come_back_full_size() -> None:
     """1280x720 is segmented at 640x360 (measured on 12 rendered scenes: F 0.881 against
     0.901 at full size, 0.43 s against 1.47 s): the sampled frame's intrinsics put every
@@ -372,6 +373,7 @@ def test_osd_learn_scenes(shared_data: Path) -> None:
     assert np.mean(fs) > 0.8, np.mean(fs)  # measured 0.88 on these 9 (all 45: 0.875)
 
 
+@pytest.mark.slow
 def test_the_setting_picks_the_segmenter_and_a_wrong_one_is_named() -> None:
     from warpgrasp.pipelines.factory import build_pipeline
     from warpgrasp.settings import Settings, SettingsError
@@ -389,6 +391,7 @@ def test_the_setting_picks_the_segmenter_and_a_wrong_one_is_named() -> None:
         Settings.from_env({"WARPGRASP_GEOMETRIC_SEGMENTER": "watershed"})
 
 
+@pytest.mark.slow
 def test_ray_casting_renders_what_splatting_does() -> None:
     from warpgrasp.synthetic import D435_640, look_at, place_objects, render
 
@@ -405,6 +408,7 @@ def test_ray_casting_renders_what_splatting_does() -> None:
         render(objects, D435_640, pose, np.random.default_rng(1), method="pathtrace")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(6))
 def test_on_a_spaced_table_every_object_is_one_whole_mask(seed: int) -> None:
     """Spaced-out objects (the tabletop segmenter's home ground): each one mask, covering the

@@ -37,6 +37,7 @@ def across_narrow_side(obj, height_below_top: float = 0.025):
     return grasp_frame(np.array([0.0, 0.0, -1.0]), rot[:, axis], tcp), float(ext[axis])
 
 
+@pytest.mark.slow
 def test_a_good_grasp_lifts_and_holds(scene) -> None:
     objects, sim = scene
     for k, obj in enumerate(objects):
@@ -75,6 +76,7 @@ def test_trials_repeat_exactly(scene) -> None:
     assert a == b
 
 
+@pytest.mark.slow
 def test_a_plate_held_by_its_rim_stays_in_the_gripper() -> None:
     """Held off-centre, a plate hangs from the pads: the trial must still see it held (its
     centre rises less than the hand), and friction must not let it creep round the pads."""

@@ -39,6 +39,7 @@ def _best_iou(labels: np.ndarray, truth: np.ndarray) -> float:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("azimuth", [0, 60, 120, 200, 290])
 def test_a_can_standing_on_a_box_is_split_from_it(azimuth: float) -> None:
     """A spam-tin-sized box (10 x 6 x 7 cm) with a soup can on it, seen from all round:
@@ -51,6 +52,7 @@ def test_a_can_standing_on_a_box_is_split_from_it(azimuth: float) -> None:
         assert _best_iou(labels, truth == k) > 0.9, k
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("category", ["mug", "bottle", "bowl", "cup", "can", "box"])
 def test_one_object_is_never_split(category: str) -> None:
     """Single objects of every bundled shape (held-out procedural instances), from three

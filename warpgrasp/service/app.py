@@ -8,6 +8,7 @@ limited (413), and malformed input gets a 4xx whose ``detail`` names the field.
 from __future__ import annotations
 
 import asyncio
+import functools
 import gc
 import hmac
 import json
@@ -125,15 +126,22 @@ class ServiceState:
         calls pay one-time costs that the first robot request should not (measured on
         tabletop_00: first segmentation 1.2 s, later ones 0.19 s). A failure is logged, not
         fatal: the service still answers, and its errors then name the problem."""
-        from ..synthetic import tabletop_scene
-
         t0 = time.perf_counter()
         try:
-            self.pipeline.predict(tabletop_scene(["mug", "bowl"], seed=0).frame)
+            self.pipeline.predict(warm_up_frame())
         except Exception as exc:  # reported, and the service goes on
             log.warning(json.dumps({"event": "warm-up failed", "error": repr(exc)}))
             return
         log.info(json.dumps({"event": "warm-up", "seconds": round(time.perf_counter() - t0, 2)}))
+
+
+@functools.cache
+def warm_up_frame() -> RGBDFrame:
+    """The rendered frame of the warm-up, made once a process: rendering it took 0.5 s of
+    every start-up (the fast tests start the app dozens of times)."""
+    from ..synthetic import tabletop_scene
+
+    return tabletop_scene(["mug", "bowl"], seed=0).frame
 
 
 # The frame's three form fields, as /predict and /v1/place take them
