@@ -10,8 +10,8 @@ object, not like the object. Only pixels near the mask's outline and low above t
 judged, so an object's inside and its upper parts are never touched, whatever their colour.
 
 Measured on OSD learn (real Kinect frames with ground truth, 45 scenes): overlap precision
-0.930 -> 0.960, recall 0.940 -> 0.927, F 0.930 -> 0.938, boundary F 0.735 -> 0.780; on our
-rendered clutter F 0.923 -> 0.928 (640x480) and 0.906 -> 0.907 (1280x720); 15-60 ms a frame.
+0.930 -> 0.960, recall 0.940 -> 0.927, F 0.930 -> 0.939, boundary F 0.735 -> 0.782; on our
+rendered clutter F 0.923 -> 0.927 (640x480) and 0.906 -> 0.908 (1280x720); 15-60 ms a frame.
 The D435's rim reached 5 cm up a cup's side on tabletop_06, hence ``low_m``; OSD alone would
 have chosen 1.5-2 cm (F 0.942 against 0.940), its Kinect fattening less."""
 
@@ -80,11 +80,10 @@ def trim_table_rims(
             out.append(mask)
             continue
         ring = table[box] & ndimage.binary_dilation(m, iterations=ring_px) & ~m
-        # the object's colours: its upper parts (a rim wider than the band is low too, and
-        # would lend the object the table's colours), or for a low object what is not judged
-        body = m & ~low[box]
-        if body.sum() < config.min_body_px:
-            body = m & ~rim
+        # the object's colours: what is not judged. (Its upper parts alone lost an object's own
+        # shaded base on our rendered clutter: recall 0.935 -> 0.919; a rim wider than the
+        # band then lends the object some of the table's colours: see the tests.)
+        body = m & ~rim
         if ring.sum() < config.min_table_px or body.sum() < config.min_body_px:
             out.append(mask)
             continue
@@ -115,7 +114,7 @@ def _filled(mask: np.ndarray) -> np.ndarray:
     return mask | ~np.isin(rest, edges[edges > 0])
 
 
-def _some(where: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+def _some(where: np.ndarray, count: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """``count`` of the pixels of ``where`` (2-D bool), drawn with repeats: (rows, cols)."""
     flat = np.flatnonzero(where)
     if len(flat) > count:
