@@ -250,7 +250,10 @@ def _bowl_set_on_mug(seed: int):
     return synthetic.render([bowl, mug], synthetic.D435_640, camera, rng)
 
 
-def _record_as_shown():
+@pytest.fixture(scope="module")
+def recorded_as_shown():
+    """The bowl-on-mug frame and its recording, made once for the tests that read it (a
+    recording runs four searches of both objects)."""
     from warpgrasp.pipelines.factory import build_pipeline, bundled_models
     from warpgrasp.pipelines.place_demonstrations import record_place_demonstration
     from warpgrasp.settings import Settings
@@ -261,14 +264,14 @@ def _record_as_shown():
     return pipeline, placed, demo
 
 
-def test_a_placement_recorded_from_a_frame_of_the_placement_itself():
+def test_a_placement_recorded_from_a_frame_of_the_placement_itself(recorded_as_shown):
     """No motion: the frame shows the bowl on the mug. Placing on that frame again moves the
     bowl little: measured 6.5 mm on the machine of 2026-12-15 and 15.3 mm on the slower Xeon
     of 2026-12-17 (same code, same frame: that CPU's rounding gives other fits, and the
     refinement then lifts the bowl 13 mm out of the fitted mug, whose top the bowl hides)."""
     from warpgrasp.results import PlaceRequest
 
-    pipeline, placed, demo = _record_as_shown()
+    pipeline, placed, demo = recorded_as_shown
     assert demo.metadata["placed_in_frame"] and demo.num_points == 100
     assert len(demo.metadata["self_errors_mm"]) == 3  # the three searches, each reported
     pipeline.set_user_placements([demo])
@@ -287,7 +290,7 @@ def test_a_placement_recorded_from_a_frame_of_the_placement_itself():
     "searches 3.4-4.3 mm over three draws of its clouds, the good recording of the tests above "
     "1.6-6.1 over five (before: 5.4-6.9 against 1.1-4.2)",
 )
-def test_a_recording_that_hides_the_parents_top_is_warned_about():
+def test_a_recording_that_hides_the_parents_top_is_warned_about(recorded_as_shown):
     """The bowl hides the mug's top, so the mug is fitted poorly and the recording should say
     so: its self-error over the warning threshold (a bowl recorded this way was put 65 mm low
     on another mug; recorded from the frame before with its motion, on the rim: the tests
@@ -295,5 +298,5 @@ def test_a_recording_that_hides_the_parents_top_is_warned_about():
     and the xfail goes."""
     from warpgrasp.pipelines.place_demonstrations import SELF_ERROR_WARN_MM
 
-    _, _, demo = _record_as_shown()
+    _, _, demo = recorded_as_shown
     assert demo.metadata["self_error_mm"] > SELF_ERROR_WARN_MM and "warning" in demo.metadata

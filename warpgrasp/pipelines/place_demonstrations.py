@@ -141,7 +141,8 @@ def record_place_demonstration(
     # five draws of the same clouds gave 1.1-9.7 mm a search. The best of three searches is
     # kept: a frame that pins the placement down is reproduced by one of them (1.1-4.2 mm on
     # those five draws; medians 2.8-6.7), one that does not by none (the bowl set on the mug,
-    # hiding its top: 5.4-6.9 mm on three draws, medians 8.1-8.7).
+    # hiding its top: 5.4-6.9 mm on three draws, medians 8.1-8.7). Those figures are from
+    # before the rim step; since, the two overlap (see SELF_ERROR_WARN_MM).
     errors = [
         _self_error(pipeline, frame, demo, wanted, child_cat, parent_cat, pair, seed)
         for seed in SELF_CHECK_SEEDS

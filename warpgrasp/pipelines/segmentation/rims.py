@@ -125,9 +125,10 @@ def _some(where: np.ndarray, count: int, rng: np.random.Generator) -> tuple[np.n
 def _nearer(colours: np.ndarray, table: cKDTree, body: np.ndarray, ratio: float) -> np.ndarray:
     """Which of ``colours`` (N, 3) RGB are ``ratio`` times nearer the table's (a tree of them)
     than the object's (B, 3), by the RGB distance to the nearest of each: a nearest-neighbour
-    colour model that takes a printed box's or a table's several colours as they are, where one mean
-    colour would not. Colours are looked up once per 8-level RGB cell (a rim of thousands of
-    pixels holds a few hundred cells; a cell's centre is at most 4 levels from its pixels)."""
+    colour model that takes a printed box's or a table's several colours as they are, where
+    one mean colour would not. Colours are looked up once per 8-level RGB cell (a rim of
+    thousands of pixels holds a few hundred cells; a cell's centre is within 4 levels of its
+    pixels)."""
     cells = np.asarray(colours, dtype=np.int32) >> 3  # (N, 3) 32 levels per channel
     keys = (cells[:, 0] << 10) | (cells[:, 1] << 5) | cells[:, 2]
     unique, where = np.unique(keys, return_inverse=True)
