@@ -17,7 +17,10 @@ class TabletopConfig:
     max_depth_m: float = 2.5
     plane_voxel_m: float = 0.01
     plane_threshold_m: float = 0.008
-    plane_candidates: int = 3  # planes tried, largest first; the table is the nearest large one
+    # planes tried, largest in the sample first, until few points are left; the table is the
+    # one that fills most of the image (a far floor seen through clutter splits into several
+    # slabs at the threshold: tabletop_06's took the first three)
+    plane_candidates: int = 8
     # RANSAC runs on this many of the voxel centres (drawn at random), the least-squares refit
     # on all of them: 16-19k centres at 640x480 cost 110 ms of RANSAC, 4,000 cost 25 ms
     plane_sample: int = 4000
@@ -76,17 +79,34 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
 
 
 def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPlane | None:
-    """RANSAC (open3d) for the table: of the few largest planes that face the camera, the nearest
-    one with a fair share of the points; None when there is none."""
+    """RANSAC (open3d) for the table: of the largest planes that face the camera, the one that
+    fills most of the image (its points over its squared distance: big and near); None when
+    there is none.
+
+    Two things keep the choice from flipping with the draw (measured on the six D435 frames,
+    24 seeds each: 17 of 192 searches took the floor 2.3 m away or a bin's wall before, none
+    now): RANSAC's sample is drawn with weight 1/distance² (the voxel centres are spread evenly
+    in space, so a far floor, which fills less of the image than the table, held most of the
+    sample and took every candidate), and each candidate is refitted and counted on every
+    centre, not on what earlier candidates left of the sample."""
     import open3d as o3d
 
-    centres, _ = voxel_downsample(points, config.plane_voxel_m)
+    # every other point: a centimetre voxel still holds a dozen or more, and the voxel sort
+    # was half the search (measured on the D435 frames, 24 seeds each: 92 ms a search against
+    # 128 ms on every point, no choice flipped, the tables within 3.1 mm of the old ones; every
+    # third point flipped one search on bin_sequence/002)
+    centres, _ = voxel_downsample(points[::2], config.plane_voxel_m)
+    if len(centres) < 3:
+        return None
+    near_weight = 1.0 / np.maximum(np.linalg.norm(centres, axis=1), 0.2) ** 2  # ~ pixels a voxel
     sample = centres
     if len(centres) > config.plane_sample:
-        pick = np.random.default_rng(config.seed).choice(len(centres), config.plane_sample, False)
+        pick = np.random.default_rng(config.seed).choice(
+            len(centres), config.plane_sample, replace=False, p=near_weight / near_weight.sum()
+        )
         sample = centres[pick]
     remaining = np.arange(len(sample))
-    best: tuple[float, SupportPlane, np.ndarray] | None = None
+    best: tuple[float, SupportPlane] | None = None
     o3d.utility.random.seed(config.seed)
     for _ in range(config.plane_candidates):
         if len(remaining) < max(50, config.min_plane_fraction * len(sample)):
@@ -94,22 +114,24 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample[remaining]))
         (a, b, c, d), inl_list = pcd.segment_plane(config.plane_threshold_m, 3, 500)
         inl = np.asarray(inl_list)
+        remaining = np.delete(remaining, inl)
+        if len(inl) < config.min_plane_fraction * len(sample):
+            continue
         n = np.array([a, b, c])
         scale = np.linalg.norm(n)
-        n, d = n / scale, d / scale
-        if d < 0:  # orient so the camera (origin) is on the positive side
-            n, d = -n, -d
-        if len(inl) >= config.min_plane_fraction * len(sample):
-            members = remaining[inl]
-            facing = abs(n[2]) > 0.3 or abs(n[1]) > 0.5  # not a wall seen edge-on
-            dist = float(np.median(np.linalg.norm(sample[members], axis=1)))
-            score = len(inl) / max(dist, 0.2) ** 2  # big and near
-            if facing and (best is None or score > best[0]):
-                best = (score, SupportPlane(n, float(d), len(inl)), members)
-        remaining = np.delete(remaining, inl)
-    if best is None:
-        return None
-    return _refine_plane(best[1], centres, config.plane_threshold_m)
+        plane = _refine_plane(
+            SupportPlane(n / scale, float(d / scale), len(inl)), centres, config.plane_threshold_m
+        )
+        if plane.offset < 0:  # orient so the camera (origin) is on the positive side
+            plane = SupportPlane(-plane.normal, -plane.offset, plane.inliers)
+        n = plane.normal
+        if not (abs(n[2]) > 0.3 or abs(n[1]) > 0.5):  # a wall seen edge-on
+            continue
+        members = np.abs(centres @ n + plane.offset) <= config.plane_threshold_m
+        score = float(near_weight[members].sum())  # ~ the pixels it fills
+        if best is None or score > best[0]:
+            best = (score, plane)
+    return None if best is None else best[1]
 
 
 def _refine_plane(
