@@ -120,12 +120,20 @@ def household_mesh(name: str):
     return trimesh.load(HOUSEHOLD_DIR / f"{name}.ply", force="mesh")
 
 
+def named_categories() -> list[str]:
+    """The bundled categories `POST /predict` names by default: not the mug tree, learned for
+    placement and fitted only when asked for (models/zoo/build.py). Since it was learned
+    (2026-12-16) the scenes drew it as a seventh of their objects, none named or grasped, and
+    the other categories' draws changed with it; the scenes are what they were before again."""
+    return [n for n in available() if load_model(n).metadata.get("named_by_default", True)]
+
+
 def scene_categories(
     n_scenes: int, rng: np.random.Generator, names: list[str] | None = None
 ) -> list[list[str]]:
-    """Three objects a scene, cycling through every name evenly (default: every category and
-    other shape)."""
-    names = names or [*available(), *OTHER_SHAPES]
+    """Three objects a scene, cycling through every name evenly (default: every category
+    named by default and every other shape)."""
+    names = names or [*named_categories(), *OTHER_SHAPES]
     order = [names[i % len(names)] for i in range(3 * n_scenes)]
     rng.shuffle(order)
     return [order[3 * i : 3 * i + 3] for i in range(n_scenes)]
@@ -262,8 +270,9 @@ def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float
     for t in data["trials"]:
         by_cat[t["category"]].append(t)
     rows, rates = [], {}
-    outside = {t["category"] for t in data["trials"]} - set(available())
-    for cat in [*available(), *sorted(outside), "all bundled", "all"]:
+    categories = named_categories()
+    outside = {t["category"] for t in data["trials"]} - set(categories)
+    for cat in [*categories, *sorted(outside), "all bundled", "all"]:
         if cat == "all":
             every = data["trials"]
         elif cat == "all bundled":
