@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -53,6 +54,34 @@ from warpgrasp.synthetic import (
 
 METHODS = ("warped", "warped_top3", "fallback", "naive")
 YAW_PERIOD = {"mug": 360.0, "box": 180.0, "open_box": 180.0}  # others: symmetric about z
+
+
+def heading_deg(mesh: trimesh.Trimesh, category: str) -> float:
+    """Which way an object faces about world z (degrees), read off its mesh alone, so that a
+    fitted mesh and a true one compare whatever frame either was made in: a mug's handle (from
+    its body's axis to the outermost 1% of its surface in plan), a box's long side
+    (the main axis of its surface in plan). Pose axes compare only meshes made in one frame: a
+    scanned mug's handle is wherever its scan put it (the household mug read 126-148 degrees
+    off on every fit by its pose)."""
+    xy = trimesh.sample.sample_surface(mesh, 20_000, seed=0)[0][:, :2]
+    if category == "mug":
+        # the body's axis: the centroid of all but the farthest tenth (the handle pulls the
+        # plain centroid its way; a per-axis median would turn with the frame)
+        centre = xy.mean(axis=0)
+        far = np.linalg.norm(xy - centre, axis=1)
+        off = xy - xy[far < np.percentile(far, 90)].mean(axis=0)
+        r = np.linalg.norm(off, axis=1)
+        out = off[r >= np.percentile(r, 99)].mean(axis=0)
+        return float(np.degrees(np.arctan2(out[1], out[0])))
+    _, vecs = np.linalg.eigh(np.cov((xy - xy.mean(0)).T))
+    return float(np.degrees(np.arctan2(vecs[1, -1], vecs[0, -1])))
+
+
+def yaw_error_deg(fitted: trimesh.Trimesh, true: trimesh.Trimesh, category: str) -> float:
+    """The angle between the two meshes' :func:`heading_deg`, modulo the category's period."""
+    d = heading_deg(fitted, category) - heading_deg(true, category)
+    p = YAW_PERIOD[category]
+    return float(abs((d + p / 2) % p - p / 2))
 
 
 RIM_GRASPABLE = {"mug", "cup", "bowl", "plate", "open_box"}  # thin walls fit any stroke
@@ -115,8 +144,6 @@ HOUSEHOLD_DIR = SHARED_DATA / "meshes" / "household"
 def household_mesh(name: str):
     """A household mesh by file stem, read once (place_objects moves a copy). The files rest
     on z = 0, centred in x and y."""
-    import trimesh
-
     return trimesh.load(HOUSEHOLD_DIR / f"{name}.ply", force="mesh")
 
 
@@ -211,17 +238,11 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None, meshes: str = "p
             row.update(found=True, label=obj.label)
             mesh_w = obj.mesh_trimesh().apply_transform(cam_to_world)
             row["chamfer_mm"] = chamfer_mm(mesh_w.sample(3000), so.mesh.sample(3000))
-            pose_w = cam_to_world @ obj.pose.as_array()
             row["centre_err_mm"] = 1000 * float(
                 np.linalg.norm(mesh_w.bounds.mean(0) - so.mesh.bounds.mean(0))
             )
             if category in YAW_PERIOD and obj.label == category:
-                d = np.degrees(
-                    np.arctan2(pose_w[1, 0], pose_w[0, 0])
-                    - np.arctan2(so.pose[1, 0], so.pose[0, 0])
-                )
-                p = YAW_PERIOD[category]
-                row["yaw_err_deg"] = float(abs((d + p / 2) % p - p / 2))
+                row["yaw_err_deg"] = yaw_error_deg(mesh_w, so.mesh, category)
 
             def execute(
                 method: str, pose_c: np.ndarray, width: float, k=k, row=row, sim=sim, T=cam_to_world
