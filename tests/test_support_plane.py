@@ -70,3 +70,18 @@ def test_real_frames_get_the_same_table_from_every_draw(shared_data: Path, name:
     for p in planes[1:]:
         # measured: at most 3.1 mm at the 95th percentile over 24 draws
         assert np.percentile(np.abs(p.height(table) - planes[0].height(table)), 95) < 0.008
+
+
+def test_searches_on_threads_find_the_plane_a_search_alone_finds() -> None:
+    # replay's workers search frames at once: open3d's RANSAC, one generator for the process,
+    # drew other planes then (a poor fit on them moved 8 mm)
+    from concurrent.futures import ThreadPoolExecutor
+
+    pts, _, _ = table_over_floor(np.random.default_rng(7))
+    alone = find_support_plane(pts, TabletopConfig())
+    assert alone is not None
+    with ThreadPoolExecutor(4) as pool:
+        planes = list(pool.map(lambda _: find_support_plane(pts, TabletopConfig()), range(8)))
+    for p in planes:
+        assert p is not None
+        assert p.offset == alone.offset and np.array_equal(p.normal, alone.normal)

@@ -168,7 +168,10 @@ class GraspStage:
             # wide for the stroke): what was seen of it is the last resort
             from_seen = self._geometric(seen, up, view_dir)
             kept = self._feasible(from_seen, obj, obstacles, own_fine, up, offset, view_dir)
-        kept.sort(key=lambda c: -c.score)
+        # a user's demonstrations first whatever their scores (a bonus alone did not keep them
+        # there: one whose self-check refit turned the mug 220 deg, 84 mm, fell behind the
+        # bundled rim grasp), then by score
+        kept.sort(key=lambda c: (not c.parts.get("user"), -c.score))
         return kept[: self.config.max_grasps]
 
     def no_grasp_reason(
@@ -404,7 +407,8 @@ class GraspStage:
             + 0.1 * clearance
             - (0.1 if is_geometric(c) else 0.0)
         )
-        # a user's demonstration is what they asked for: ahead of the bundled ones, ranked among
-        # themselves by how well each predicts itself (the paper's heuristic)
+        # a user's demonstration is what they asked for: ahead of the bundled ones (``grasps``
+        # sorts them first), ranked among themselves by how well each predicts itself (the
+        # paper's heuristic)
         if c.parts.get("user"):
             c.score += 0.1 - 0.002 * min(WORST_SELF_ERROR_MM, c.parts.get("self_error_mm", 0.0))

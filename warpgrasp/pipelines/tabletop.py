@@ -79,18 +79,16 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
 
 
 def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPlane | None:
-    """RANSAC (open3d) for the table: of the largest planes that face the camera, the one that
+    """RANSAC for the table: of the largest planes that face the camera, the one that
     fills most of the image (its points over its squared distance: big and near); None when
     there is none.
 
-    Two things keep the choice from flipping with the draw (measured on the six D435 frames,
+    Two things keep the choice from flipping with the draw (measured on eight D435 frames,
     24 seeds each: 17 of 192 searches took the floor 2.3 m away or a bin's wall before, none
     now): RANSAC's sample is drawn with weight 1/distance² (the voxel centres are spread evenly
     in space, so a far floor, which fills less of the image than the table, held most of the
     sample and took every candidate), and each candidate is refitted and counted on every
     centre, not on what earlier candidates left of the sample."""
-    import open3d as o3d
-
     # every other point: a centimetre voxel still holds a dozen or more, and the voxel sort
     # was half the search (measured on the D435 frames, 24 seeds each: 92 ms a search against
     # 128 ms on every point, no choice flipped, the tables within 3.1 mm of the old ones; every
@@ -105,22 +103,13 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
             len(centres), config.plane_sample, replace=False, p=near_weight / near_weight.sum()
         )
         sample = centres[pick]
-    remaining = np.arange(len(sample))
     best: tuple[float, SupportPlane] | None = None
-    o3d.utility.random.seed(config.seed)
-    for _ in range(config.plane_candidates):
-        if len(remaining) < max(50, config.min_plane_fraction * len(sample)):
-            break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample[remaining]))
-        (a, b, c, d), inl_list = pcd.segment_plane(config.plane_threshold_m, 3, 500)
-        inl = np.asarray(inl_list)
-        remaining = np.delete(remaining, inl)
-        if len(inl) < config.min_plane_fraction * len(sample):
+    for n, d, taken in _ransac_planes(sample, config):
+        if taken < config.min_plane_fraction * len(sample):
             continue
-        n = np.array([a, b, c])
         scale = np.linalg.norm(n)
         plane = _refine_plane(
-            SupportPlane(n / scale, float(d / scale), len(inl)), centres, config.plane_threshold_m
+            SupportPlane(n / scale, float(d / scale), taken), centres, config.plane_threshold_m
         )
         if plane.offset < 0:  # orient so the camera (origin) is on the positive side
             plane = SupportPlane(-plane.normal, -plane.offset, plane.inliers)
@@ -134,21 +123,64 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
     return None if best is None else best[1]
 
 
+def _ransac_planes(
+    sample: np.ndarray, config: TabletopConfig, iterations: int = 500
+) -> list[tuple[np.ndarray, float, int]]:
+    """Up to ``config.plane_candidates`` RANSAC planes (n, d, points taken), the largest in
+    ``sample`` first, each one's points removed before the next; seeded by ``config.seed``.
+
+    Our own, not open3d's ``segment_plane``: that one draws from one generator for the whole
+    process, on however many threads OpenMP gives it, so two searches at once (replay's worker
+    threads) or another thread count (a Ray worker) drew other planes, and a frame's objects
+    came out up to 8 mm apart. Here every hypothesis is scored in one (points x hypotheses)
+    product: about as fast (4,000 points x 500 hypotheses a candidate)."""
+    rng = np.random.default_rng(config.seed)
+    out: list[tuple[np.ndarray, float, int]] = []
+    remaining = np.arange(len(sample))
+    for _ in range(config.plane_candidates):
+        if len(remaining) < max(50, config.min_plane_fraction * len(sample)):
+            break
+        pts = sample[remaining]
+        tri = pts[rng.integers(0, len(pts), size=(iterations, 3))]  # (I, 3 points, 3)
+        normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (I, 3)
+        length = np.linalg.norm(normals, axis=1)
+        keep = length > 1e-9  # three points on a line make no plane
+        if not keep.any():
+            break
+        normals = normals[keep] / length[keep, None]
+        offsets = -(normals * tri[keep, 0]).sum(1)
+        counts = (np.abs(pts @ normals.T + offsets) <= config.plane_threshold_m).sum(0)  # (I,)
+        best = int(np.argmax(counts))
+        inl = np.flatnonzero(
+            np.abs(pts @ normals[best] + offsets[best]) <= config.plane_threshold_m
+        )
+        out.append((normals[best], float(offsets[best]), len(inl)))
+        remaining = np.delete(remaining, inl)
+    return out
+
+
 def _refine_plane(
-    plane: SupportPlane, points: np.ndarray, threshold: float, rounds: int = 3
+    plane: SupportPlane, points: np.ndarray, threshold: float, rounds: int = 10
 ) -> SupportPlane:
     """Least-squares refit on the inliers (RANSAC's plane passes through 3 noisy points, so it
-    is tilted by up to a threshold across the table)."""
+    is tilted by up to a threshold across the table), repeated until the inliers stop changing
+    (at most ``rounds`` times): the plane is then the fit of that set, not of where RANSAC
+    started."""
     n, d = plane.normal, plane.offset
+    members = np.abs(points @ n + d) <= threshold
     for _ in range(rounds):
-        inl = points[np.abs(points @ n + d) <= threshold]
+        inl = points[members]
         if len(inl) < 3:
             break
         centre = inl.mean(0)
         _, _, vt = np.linalg.svd(inl - centre, full_matrices=False)
         n_new = vt[2] if vt[2] @ n > 0 else -vt[2]
         n, d = n_new, float(-n_new @ centre)
-    return SupportPlane(n, d, int((np.abs(points @ n + d) <= threshold).sum()))
+        now = np.abs(points @ n + d) <= threshold
+        if np.array_equal(now, members):
+            break
+        members = now
+    return SupportPlane(n, d, int(members.sum()))
 
 
 def height_noise_floor(z: np.ndarray, config: TabletopConfig) -> np.ndarray:
