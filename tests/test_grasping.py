@@ -182,6 +182,27 @@ def test_stage_filters_collisions_and_ranks() -> None:
     assert {"straddle", "fit", "clearance"} <= set(free[0].parts)
 
 
+def test_a_users_demonstration_ranks_first_even_when_it_scores_lowest() -> None:
+    # the README's promise; a score bonus alone lost it (a self-check error over 25 mm leaves
+    # 0.05, and a lower clearance took that)
+    model = load_model("cup")
+    _, pts = _table_scene_object("cup")
+    up = np.array([0.0, 0.0, 1.0])
+    fit = fit_shape(model, pts, up=up, mode="upright")
+    obj = ShapedObject(ObjectCloud(pts, np.zeros((2, 2), bool), (0, 0, 1, 1)), "cup", fit)
+    bundled = load_bundled("cup")
+    ranked = GraspStage({"cup": bundled}).grasps(obj, np.zeros((0, 3)), up, 0.0)
+    worst = next(d for d in bundled if d.name == ranked[-1].source)
+    assert ranked[0].score - ranked[-1].score > 0.1  # more than any bonus makes up
+    mine = replace(
+        worst, name="mine", metadata={**worst.metadata, "source": "user", "self_error_mm": 84.0}
+    )
+    got = GraspStage({"cup": [*bundled, mine]}).grasps(obj, np.zeros((0, 3)), up, 0.0)
+    assert got[0].source == "mine"
+    rest = got[1:]
+    assert all(rest[i].score >= rest[i + 1].score for i in range(len(rest) - 1))
+
+
 @pytest.mark.slow
 def test_a_grasp_whose_way_in_is_blocked_is_dropped_though_its_final_pose_is_clear() -> None:
     """Points where the palm passes 10 cm before the grasp (a shelf, another object's top)
