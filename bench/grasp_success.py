@@ -147,12 +147,13 @@ def household_mesh(name: str):
     return trimesh.load(HOUSEHOLD_DIR / f"{name}.ply", force="mesh")
 
 
-def named_categories() -> list[str]:
+@cache  # each model file read once a run, not at every call
+def named_categories() -> tuple[str, ...]:
     """The bundled categories `POST /predict` names by default: not the mug tree, learned for
     placement and fitted only when asked for (models/zoo/build.py). Since it was learned
     (2026-12-16) the scenes drew it as a seventh of their objects, none named or grasped, and
     the other categories' draws changed with it; the scenes are what they were before again."""
-    return [n for n in available() if load_model(n).metadata.get("named_by_default", True)]
+    return tuple(n for n in available() if load_model(n).metadata.get("named_by_default", True))
 
 
 def scene_categories(

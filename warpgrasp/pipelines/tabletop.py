@@ -80,8 +80,8 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
 
 def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPlane | None:
     """RANSAC for the table: of the largest planes that face the camera, the one that
-    fills most of the image (its points over its squared distance: big and near); None when
-    there is none.
+    fills most of the image (its voxel centres, each weighted by 1/distance²: big and near);
+    None when there is none.
 
     Two things keep the choice from flipping with the draw (measured on eight D435 frames,
     24 seeds each: 17 of 192 searches took the floor 2.3 m away or a bin's wall before, none
@@ -107,10 +107,7 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
     for n, d, taken in _ransac_planes(sample, config):
         if taken < config.min_plane_fraction * len(sample):
             continue
-        scale = np.linalg.norm(n)
-        plane = _refine_plane(
-            SupportPlane(n / scale, float(d / scale), taken), centres, config.plane_threshold_m
-        )
+        plane = _refine_plane(SupportPlane(n, d, taken), centres, config.plane_threshold_m)
         if plane.offset < 0:  # orient so the camera (origin) is on the positive side
             plane = SupportPlane(-plane.normal, -plane.offset, plane.inliers)
         n = plane.normal
@@ -126,7 +123,7 @@ def find_support_plane(points: np.ndarray, config: TabletopConfig) -> SupportPla
 def _ransac_planes(
     sample: np.ndarray, config: TabletopConfig, iterations: int = 500
 ) -> list[tuple[np.ndarray, float, int]]:
-    """Up to ``config.plane_candidates`` RANSAC planes (n, d, points taken), the largest in
+    """Up to ``config.plane_candidates`` RANSAC planes (unit n, d, points taken), the largest in
     ``sample`` first, each one's points removed before the next; seeded by ``config.seed``.
 
     Our own, not open3d's ``segment_plane``: that one draws from one generator for the whole
