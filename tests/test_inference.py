@@ -338,3 +338,24 @@ def test_the_naming_refinement_does_not_undo_a_good_quick_fit() -> None:
         refined = fit_batch([bottle], [obj.points], up, REFINE_FIT, [quick], [obj.free_space])[0]
         assert refined.observed_chamfer_m < quick.observed_chamfer_m + 0.0003, seed
         assert refined.observed_chamfer_m < 0.003, seed
+
+
+def test_a_fits_distance_on_a_subsample_estimates_the_whole_clouds() -> None:
+    """``final_observed_points`` measures a finished fit on a fixed subsample of its cloud:
+    the same optimisation, the same start chosen, and a mean distance close to the one over
+    every point (measured 0.004-0.046 mm apart on these views; asserted under 0.15 mm)."""
+    model = load_model("mug")
+    quick = FitConfig(mode="upright", starts=6, coarse_steps=15, fine_steps=5)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        cloud = procedural.partial_view(procedural.generate("mug", 20 + seed), 4000, rng)
+        up = np.array([0.0, 0.0, 1.0])
+        whole = fit_batch([ShapeFitter(model)], [cloud], up, quick)[0]
+        sub = fit_batch(
+            [ShapeFitter(model)], [cloud], up, replace(quick, final_observed_points=1000)
+        )[0]
+        np.testing.assert_array_equal(sub.latent, whole.latent)
+        assert abs(sub.observed_chamfer_m - whole.observed_chamfer_m) * 1000 < 0.15
+        # on exactly 1,000 of the cloud's points, not the whole cloud's
+        truth = cKDTree(sub.completed).query(cloud)[0]
+        assert sub.observed_chamfer_m != pytest.approx(float(truth.mean()), abs=1e-9)

@@ -40,7 +40,7 @@ class ScriptedFits:
     def __call__(self, fitters, clouds, up, config, init=None, free_space=None, rivals=None):
         if init is not None:
             kind = "refine"
-        elif config.observed_points == shape_stage.QUICK_FIT.observed_points:
+        elif config.race_ratio is not None:  # only the naming's quick fits race
             kind = "quick"
         else:
             kind = "search"

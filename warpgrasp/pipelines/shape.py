@@ -69,6 +69,7 @@ QUICK_FIT = FitConfig(
     # synthetic naming scenes: named right 95/107 at 2.5 and 4, 92/107 at 1.6, 93/107 without
     # a race; shape stage 73 s in all at 2.5, 130 s without)
     race_ratio=2.5,
+    final_observed_points=1000,
 )
 
 
@@ -82,6 +83,16 @@ QUICK_FIT = FitConfig(
 # nearest-neighbour work in all (grasp success, seed 0: 88% against 86% at 2,000)
 REFINE_FIT = FitConfig(
     mode="upright", coarse_steps=20, fine_steps=30, fine_model_points=1000, lr=0.01
+)
+
+
+# the search again for a refined fit that explains its cloud poorly: the full search's steps,
+# the quick fit's points. Measured on the 16 retried fits of tabletop_00, _02, _06 and _07:
+# fits within 0.2 mm of the full search's (the three it rescued below 3.5 mm still below) in
+# 64% of its time; its steps, not its points, are what rescue (40 + 20 steps on the full
+# search's points lost all three)
+RETRY_FIT = FitConfig(
+    mode="upright", observed_points=300, coarse_model_points=300, fine_model_points=1000
 )
 
 
@@ -104,6 +115,7 @@ class NamingConfig:
     # the annotated real frames: rescued fits came from 3.6-4.7 mm; out-of-category objects
     # at 8-10 mm cost a full search each for nothing)
     retry_below_mm: float = 6.0
+    retry_fit: FitConfig | None = RETRY_FIT  # the search again (None: the stage's full fit)
     # the shape cues of evidence.py (ruled_out_by_shape): an object whose inside is in view is
     # no can, box or bottle; one in full view whose footprint is elongated no can, bowl or plate
     shape_cues: bool = True
@@ -255,6 +267,7 @@ class ShapeStage:
         full = replace(self.fit_config, mode=mode, seed=seed)
         quick = replace(self.naming.quick_fit, mode=mode, seed=seed)
         refine = replace(self.naming.refine_fit or full, mode=mode, seed=seed)
+        again = replace(self.naming.retry_fit or full, mode=mode, seed=seed)
         allowed = (
             [c for c in (self.category_for(x) for x in classes) if c]
             if classes
@@ -303,7 +316,7 @@ class ShapeStage:
             if self.naming.retry_poor_fits
             and self.naming.unknown_above_mm < best_mm.get(i, 0.0) <= self.naming.retry_below_mm
         ]
-        for key, fit in self._fit_groups(retry, objects, up, full).items():
+        for key, fit in self._fit_groups(retry, objects, up, again).items():
             if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
                 full_fits[key] = fit
         for i, cat in named:

@@ -59,6 +59,11 @@ class FitConfig:
     coarse_model_points: int = 400
     fine_model_points: int = 2000
     observed_points: int = 500  # observed cloud subsample per step
+    # the fit's reported distance (and the choice between its last starts) on at most this many
+    # of the cloud's points, exactly (None: all). The KD-tree queries of every start that
+    # finishes were a sixth of the naming fits' time at 4,000 points; a fixed random 1,000
+    # estimate a mean distance to about 0.05 mm, well inside the ratios naming ranks by
+    final_observed_points: int | None = None
     lr: float = 0.02
     # The paper's beta (object-size term) is 1e-2; measured on held-out mugs it shrinks the
     # completed shape (5.4 mm Chamfer vs 2.9 mm at 3e-4), so we keep it only as a weak guard.
@@ -543,6 +548,17 @@ def fit_batch(
             )
         centres.append(cloud.mean(0))
         pts_list.append(cloud - centres[-1])
+    # the points each pair's finish measures (a fixed subsample per pair, see the config)
+    final_pts = [
+        pts
+        if cfg.final_observed_points is None or len(pts) <= cfg.final_observed_points
+        else pts[
+            np.random.default_rng([cfg.seed, 2]).choice(
+                len(pts), cfg.final_observed_points, replace=False
+            )
+        ]
+        for pts in pts_list
+    ]
     stack = _ModelStack(models)
     which = [models.index(f) for f in fitters]
     lat = stack.latent_dim
@@ -581,7 +597,7 @@ def fit_batch(
         keys = [(b, s_i) for b, cands in jobs for s_i in cands]
         full = {(b, s_i): stack.all_points(st, rot[s_i], s_i) for b, s_i in keys}
         dists = dict(
-            zip(keys, observed_distances([(full[k], pts_list[k[0]]) for k in keys]), strict=True)
+            zip(keys, observed_distances([(full[k], final_pts[k[0]]) for k in keys]), strict=True)
         )
         out = []
         for b, cands in jobs:
