@@ -323,6 +323,43 @@ def test_a_small_feature_of_its_wholes_colour_rising_from_its_top_joins_it() -> 
     assert _stud_on_a_brick((120, 140, 40), 0.05).max() == 2  # another colour (0.074 away)
 
 
+def _box_top_and_front(top_rgb, front_rgb, folded_up: bool = False):
+    """A lying box seen from the front and above: its top face (label 1, 30 mm up, 50 x 50
+    mm) over its front face (label 2, from the table up to the top's front edge); 1 px along
+    the image = 2 mm along the table. ``folded_up``: the second face rises from the top's
+    back edge instead, 30 to 80 mm (a wall standing on a slab)."""
+    labels = np.zeros((50, 40), np.int32)
+    labels[5:25, 5:35] = 1
+    labels[25:45, 5:35] = 2
+    ys, xs = np.mgrid[0:50, 0:40]
+    x = xs * 0.002
+    y = np.where(labels == 1, (25 - ys) * 0.0025, 0.0)  # the top recedes, the front is upright
+    height = np.where(labels == 1, 0.03, (45 - ys) * 0.0015)
+    if folded_up:
+        y = np.where(labels == 2, 0.05, y)
+        height = np.where(labels == 2, 0.03 + (45 - ys) * 0.0025, height)
+    height = np.where(labels > 0, height, np.nan)
+    color = np.zeros((50, 40, 3), np.uint8)
+    color[labels == 1] = top_rgb
+    color[labels == 2] = front_rgb
+    planar = np.stack([x, y], -1)
+    return labels, color, height, labels > 0, planar
+
+
+def test_a_washed_out_top_joins_its_saturated_front_and_one_rising_above_it_does_not() -> None:
+    """A lying brick's top in the light is its front's hue at half its saturation
+    (tabletop_04); the two faces join as one object. Another hue, or a face rising 5 cm over
+    the other (something standing on it), keeps them apart."""
+    config = MergeConfig(min_object_px=20)
+    washed, saturated = (215, 205, 150), (215, 185, 40)  # saturation 0.26 and 0.65, 52 deg
+    assert merge_parts(*_box_top_and_front(washed, saturated), config).max() == 1
+    without = MergeConfig(min_object_px=20, face_saturation_ratio=np.inf)
+    assert merge_parts(*_box_top_and_front(washed, saturated), without).max() == 2
+    assert merge_parts(*_box_top_and_front((150, 205, 215), saturated), config).max() == 2
+    folded = _box_top_and_front(washed, saturated, folded_up=True)
+    assert merge_parts(*folded, config).max() == 2
+
+
 STACKED = ("soup can", "spam tin", "eraser on the red container", "red container under the eraser")
 
 

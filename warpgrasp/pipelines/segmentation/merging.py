@@ -62,6 +62,19 @@ class MergeConfig:
     min_saturation: float = 0.15  # a hue is only read off regions this colourful (0..1)
     base_height_m: float = 0.02  # a region with pixels this low over the table stands there
     min_base_px: int = 10
+    # two faces of one object, one washed out by the light: of one hue, one this many times
+    # as saturated as the other (a lying brick's top over its front, tabletop_04: hues 53 and
+    # 50 deg, saturation 0.27 and 0.60, chromaticity 0.098 apart), join where they share this
+    # much of the smaller one's outline, end at one height (their 95th-percentile heights
+    # within face_rise_m: the brick's 35 and 32 mm; a thing standing on another rises out of
+    # it) and together are nearly convex (the brick's faces 7.7 mm; two cans side by side
+    # meet in a crease centimetres deep). A bowl's front lip beside its lit inside differs
+    # less (0.24 against 0.34) and is left to the other tests (joined to the bowl with its
+    # shaker, it hid the shaker's support face from stacking.py)
+    face_saturation_ratio: float = 1.6
+    face_border_fraction: float = 0.3
+    face_rise_m: float = 0.01
+    face_concavity_m: float = 0.01
 
 
 def adjacency(labels: np.ndarray) -> dict[tuple[int, int], int]:
@@ -256,6 +269,13 @@ def _same_hue(a: tuple[float, float], b: tuple[float, float], config: MergeConfi
     return bool(min(sa, sb) >= config.min_saturation and gap < config.cap_hue_deg)
 
 
+def washed_out_face(a: tuple[float, float], b: tuple[float, float], config: MergeConfig) -> bool:
+    """Are two regions' :func:`hue` readings one hue, one far more saturated than the other:
+    two faces of one object, one of them in the light (see MergeConfig.face_saturation_ratio)?"""
+    lo, hi = sorted((a[1], b[1]))
+    return _same_hue(a, b, config) and hi >= config.face_saturation_ratio * lo
+
+
 def merge_parts(
     labels: np.ndarray,
     color: np.ndarray,
@@ -320,6 +340,15 @@ def merge_parts(
                     core,
                 )
                 or _lies_within(part, whole, xy, hs, chroma, config)
+                or (
+                    border >= config.face_border_fraction * outline[part]
+                    and washed_out_face(hues[part], hues[whole], config)
+                    and len(hs[part]) >= 10
+                    and len(hs[whole]) >= 10
+                    and abs(np.percentile(hs[part], 95) - np.percentile(hs[whole], 95))
+                    <= config.face_rise_m
+                    and convex_gain_m(xy, hs, part, whole) <= config.face_concavity_m
+                )
                 or (
                     areas[part] <= config.cap_fraction * areas[whole]
                     and areas[part] <= config.cap_max_px * px2
