@@ -380,6 +380,8 @@ def test_real_annotated_frames(shared_data: Path) -> None:
         missed += s.missed
         if name == "tabletop_07":  # the red mug's inside, seen over its rim, is the mug
             assert s.spurious == 0, s.spurious
+        if name in ("tabletop_00", "tabletop_04", "tabletop_07"):  # the spaced-out frames:
+            assert len(masks) == len(objs), (name, len(masks))  # one mask an object (the brick)
         # no table patch, chair edge or shadow line where a bin's floor meets its wall: at
         # most one piece of an object a frame (measured: a brick's face, a marker in a mug, a
         # toy's legs; a toy's red tip joins it by its hue)
@@ -392,7 +394,8 @@ def test_real_annotated_frames(shared_data: Path) -> None:
                 assert s.owner[j] >= 0, (name, o["what"])
     assert objects == 43
     assert alone >= 39, alone  # measured 41 of 43 (36 before the stacking split; tabletop: 22)
-    assert spurious <= 6, spurious  # measured 4 over the six frames (5 before the hue test)
+    # measured 3 over the six frames (4 before the washed-out face test, 5 before the hue test)
+    assert spurious <= 5, spurious
     assert missed == 0, missed  # the marker lying by tabletop_06's coffee bag was, at 2.4 mm
 
 
