@@ -90,7 +90,8 @@ REFINE_FIT = FitConfig(
 # the quick fit's points. Measured on the 16 retried fits of tabletop_00, _02, _06 and _07:
 # fits within 0.2 mm of the full search's (the three it rescued below 3.5 mm still below) in
 # 64% of its time; its steps, not its points, are what rescue (40 + 20 steps on the full
-# search's points lost all three)
+# search's points lost all three). The price: one box of the synthetic grasp benchmark's 47
+# named objects, which the full search rescued (43/47 against 44; also with 2,000 fine points)
 RETRY_FIT = FitConfig(
     mode="upright", observed_points=300, coarse_model_points=300, fine_model_points=1000
 )

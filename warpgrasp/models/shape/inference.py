@@ -659,7 +659,15 @@ def fit_batch(
             lead: dict[int, float] = {}
             for b, v in best.items():
                 lead[rivals[b]] = min(v, lead.get(rivals[b], np.inf))
-            losers = {b for b, v in best.items() if v > cfg.race_ratio * lead[rivals[b]]}
+            # a pair down to one start races from the last halving on: it costs a twelfth of a
+            # many-start one, and one start has no other to fall back on when it converges
+            # slowly (a cup's, 10 mm at the first halving, 2.0 at the end, its cloud's best)
+            losers = {
+                b
+                for b, v in best.items()
+                if v > cfg.race_ratio * lead[rivals[b]]
+                and (len(order[b]) > 1 or step >= max(prune_at))
+            }
         if losers:
             with torch.no_grad():
                 rot = _rotation(st, cfg)
