@@ -116,7 +116,9 @@ def test_a_poor_fit_searches_again_and_is_unknown_only_if_still_poor(stage, monk
     script = {("mug", "quick"): 4.0, ("can", "quick"): 4.5, ("box", "quick"): 8.0}
     script |= {("mug", "refine"): 4.2, ("can", "refine"): 4.4, ("mug", "search"): 2.0}
     (out,), fits = run(stage, monkeypatch, script, [object_of_size(*MUG_SIZED)])
-    assert sorted(c for c, k in fits.calls if k == "search") == ["can", "mug"]
+    # the object's best refined fit searches again, not every finalist: rescued fits were
+    # their object's best on the annotated real frames
+    assert [c for c, k in fits.calls if k == "search"] == ["mug"]
     assert out.label == "mug" and out.fit.stage == "search"
     del script[("mug", "search")]  # the search finds nothing better: unknown, scored
     (out,), _ = run(stage, monkeypatch, script, [object_of_size(*MUG_SIZED)])

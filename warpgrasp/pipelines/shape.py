@@ -111,7 +111,11 @@ class NamingConfig:
     # max_finalists: quick fits this close do not order the categories (None: no more)
     runoff_ratio: float | None = 1.25
     max_finalists: int = 4
-    retry_poor_fits: bool = True  # a refined fit above unknown_above_mm searches again
+    # an object's best refined fit, above unknown_above_mm, searches again (only the best: the
+    # fits a search rescued on the annotated real frames were their object's best, and every
+    # finalist's search cost tabletop_00 0.46 s against 0.25 for its drill's best alone,
+    # naming the same on four cloud draws and the synthetic grasp benchmark)
+    retry_poor_fits: bool = True
     # ... unless it is this far off: no search brought one above 8 mm under 7.7 (measured on
     # the annotated real frames: rescued fits came from 3.6-4.7 mm; out-of-category objects
     # at 8-10 mm cost a full search each for nothing)
@@ -316,6 +320,7 @@ class ShapeStage:
             for i, c in finalists
             if self.naming.retry_poor_fits
             and self.naming.unknown_above_mm < best_mm.get(i, 0.0) <= self.naming.retry_below_mm
+            and 1000.0 * full_fits[(i, c)].observed_chamfer_m == best_mm[i]
         ]
         for key, fit in self._fit_groups(retry, objects, up, again).items():
             if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
