@@ -193,7 +193,7 @@ def test_one_batch_over_several_models_fits_each_pair_as_alone() -> None:
 @pytest.mark.slow
 def test_a_category_far_behind_its_rivals_stops_early_and_the_winner_is_unchanged() -> None:
     """Naming races the categories tried on one object: a pair far behind its cloud's best at a
-    halving stops there with its fit so far (a one-start pair from the last halving on); the
+    halving stops there with its fit so far (a one-start pair from the second halving on); the
     other pairs run on as without the race."""
     from warpgrasp.pipelines.shape import QUICK_FIT
 
@@ -208,10 +208,10 @@ def test_a_category_far_behind_its_rivals_stops_early_and_the_winner_is_unchange
     free = fit_batch([mug, plate], [cloud, cloud], up, replace(cfg, race_ratio=None))
     assert [f.steps for f in free] == [total, total]
     assert raced[0].steps == total and raced[1].steps < total  # the plate lost, early
-    # ... but not before the last halving (step 30 of 40): one start, as a yaw-symmetric
+    # ... but not before the second halving (step 20 of 40): one start, as a yaw-symmetric
     # model has, has no other to fall back on while it converges (a real cup's stopped at
     # step 10 at 10 mm, where it ends at 2.0, its cloud's best)
-    assert raced[1].steps == 30
+    assert raced[1].steps == 20
     assert raced[1].observed_chamfer_m > 2.0 * raced[0].observed_chamfer_m
     assert np.linalg.norm(raced[0].pose[:3, 3] - free[0].pose[:3, 3]) < 0.005
     assert rotation_error_deg(raced[0].pose[:3, :3], free[0].pose[:3, :3]) < 3.0

@@ -659,14 +659,16 @@ def fit_batch(
             lead: dict[int, float] = {}
             for b, v in best.items():
                 lead[rivals[b]] = min(v, lead.get(rivals[b], np.inf))
-            # a pair down to one start races from the last halving on: it costs a twelfth of a
-            # many-start one, and one start has no other to fall back on when it converges
-            # slowly (a cup's, 10 mm at the first halving, 2.0 at the end, its cloud's best)
+            # a pair down to one start races from the second halving on: one start has no
+            # other to fall back on while it converges slowly (a real cup's: 10 mm at the
+            # first halving, 2.0 at the end, its cloud's best), and it costs a twelfth of a
+            # many-start pair (measured on tabletop_00: 2% more time than racing it at once,
+            # where waiting for the last halving cost 7.5% and named the same)
             losers = {
                 b
                 for b, v in best.items()
                 if v > cfg.race_ratio * lead[rivals[b]]
-                and (len(order[b]) > 1 or step >= max(prune_at))
+                and (len(order[b]) > 1 or step >= one_start_race_from)
             }
         if losers:
             with torch.no_grad():
@@ -681,6 +683,7 @@ def fit_batch(
     starts = cfg.num_starts
     halvings = max(0, int(np.ceil(np.log2(max(1, starts / max(1, cfg.survivors))))))
     prune_at = {int(cfg.coarse_steps * (i + 1) / (halvings + 1)) for i in range(halvings)}
+    one_start_race_from = sorted(prune_at)[min(1, len(prune_at) - 1)] if prune_at else 0
     alive = starts
     for step in range(1, cfg.coarse_steps + 1):
         loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra)
