@@ -309,18 +309,19 @@ class ShapeStage:
             finalists += [(i, c) for c in finalists_of(quick_m, self.naming)]
         # the full fits refine the quick ones (same model, same cloud) instead of searching again
         full_fits = self._fit_groups(finalists, objects, up, full, quick_fits, refine)
-        # a refined fit that still explains the cloud poorly gets a full search before the
-        # object is called unknown (a quick fit can start in the wrong basin)
-        best_mm = {
-            i: 1000.0 * min(full_fits[(j, c)].observed_chamfer_m for j, c in finalists if j == i)
+        # an object whose best refined fit still explains its cloud poorly searches again with
+        # that category before it is called unknown (a quick fit can start in the wrong basin)
+        best_refined = {  # (mean distance mm, category) per shortlisted object
+            i: min(
+                (1000.0 * full_fits[(j, c)].observed_chamfer_m, c) for j, c in finalists if j == i
+            )
             for i in shortlisted
         }
         retry = [
             (i, c)
-            for i, c in finalists
+            for i, (mm, c) in best_refined.items()
             if self.naming.retry_poor_fits
-            and self.naming.unknown_above_mm < best_mm.get(i, 0.0) <= self.naming.retry_below_mm
-            and 1000.0 * full_fits[(i, c)].observed_chamfer_m == best_mm[i]
+            and self.naming.unknown_above_mm < mm <= self.naming.retry_below_mm
         ]
         for key, fit in self._fit_groups(retry, objects, up, again).items():
             if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
