@@ -269,11 +269,26 @@ def _same_hue(a: tuple[float, float], b: tuple[float, float], config: MergeConfi
     return bool(min(sa, sb) >= config.min_saturation and gap < config.cap_hue_deg)
 
 
-def washed_out_face(a: tuple[float, float], b: tuple[float, float], config: MergeConfig) -> bool:
-    """Are two regions' :func:`hue` readings one hue, one far more saturated than the other:
-    two faces of one object, one of them in the light (see MergeConfig.face_saturation_ratio)?"""
-    lo, hi = sorted((a[1], b[1]))
-    return _same_hue(a, b, config) and hi >= config.face_saturation_ratio * lo
+def _faces_of_one_object(
+    part: int,
+    whole: int,
+    hues: dict[int, tuple[float, float]],
+    xy: dict[int, np.ndarray],
+    hs: dict[int, np.ndarray],
+    config: MergeConfig,
+) -> bool:
+    """Are ``part`` and ``whole`` two faces of one object, one of them in the light: one hue,
+    one far more saturated, ending at one height and nearly convex together (see
+    MergeConfig.face_saturation_ratio)? The border share is the caller's test."""
+    lo, hi = sorted((hues[part][1], hues[whole][1]))
+    if not _same_hue(hues[part], hues[whole], config) or hi < config.face_saturation_ratio * lo:
+        return False
+    if len(hs[part]) < 10 or len(hs[whole]) < 10:
+        return False
+    rise = abs(np.percentile(hs[part], 95) - np.percentile(hs[whole], 95))
+    return bool(
+        rise <= config.face_rise_m and convex_gain_m(xy, hs, part, whole) <= config.face_concavity_m
+    )
 
 
 def merge_parts(
@@ -342,12 +357,7 @@ def merge_parts(
                 or _lies_within(part, whole, xy, hs, chroma, config)
                 or (
                     border >= config.face_border_fraction * outline[part]
-                    and washed_out_face(hues[part], hues[whole], config)
-                    and len(hs[part]) >= 10
-                    and len(hs[whole]) >= 10
-                    and abs(np.percentile(hs[part], 95) - np.percentile(hs[whole], 95))
-                    <= config.face_rise_m
-                    and convex_gain_m(xy, hs, part, whole) <= config.face_concavity_m
+                    and _faces_of_one_object(part, whole, hues, xy, hs, config)
                 )
                 or (
                     areas[part] <= config.cap_fraction * areas[whole]
