@@ -123,3 +123,34 @@ def test_the_shape_benchs_rendered_view_sees_the_mug_where_it_is_and_the_wall_pa
     assert np.percentile(_penalty_mm(free, moved), 5) > 15.0
     assert abs(np.linalg.norm(up) - 1.0) < 1e-9
     assert abs(float(np.ptp(full @ up)) - mesh.extents[2]) < 2e-3
+
+
+def test_the_penalty_gradient_is_the_penalty_s_derivative() -> None:
+    """The fit steps on the hand-written gradient: it must match central differences of the
+    penalty itself (float64, points across the crop, its border and past the image's edge)."""
+    from warpgrasp.models.shape.free_space import FreeSpace
+
+    rng = np.random.default_rng(5)
+    dist = rng.uniform(0.0, 30.0, (37, 53)).astype(np.float32)
+    free = FreeSpace(dist, 100, 80, 600.0, 610.0, 320.0, 240.0, 640, 480)
+    batch = FreeSpaceBatch([free, None], torch.float64)
+    # pixels from 30 left of the crop to past the image's right edge, depths 0.3-1.2 m
+    u = rng.uniform(70.0, 700.0, (2, 400))
+    v = rng.uniform(50.0, 160.0, (2, 400))
+    z = rng.uniform(0.3, 1.2, (2, 400))
+    pts = torch.as_tensor(np.stack([(u - 320.0) * z / 600.0, (v - 240.0) * z / 610.0, z], -1))
+    owner = torch.tensor([0, 1])
+    pen, grad = batch.penalty_and_gradient(pts, owner)
+    assert pen.shape == (2, 400) and grad.shape == (2, 400, 3)
+    assert float(pen[0].max()) > 0.0 and float(pen[1].abs().max()) == 0.0  # None: none
+    assert float(grad[1].abs().max()) == 0.0
+    h = 1e-10  # metres: a pixel is 0.5-2 mm, so few points lie this near a cell's edge (a kink)
+    numeric = torch.zeros_like(grad)
+    for axis in range(3):
+        step = torch.zeros(3, dtype=torch.float64)
+        step[axis] = h
+        ahead = batch.penalty(pts + step, owner)
+        behind = batch.penalty(pts - step, owner)
+        numeric[..., axis] = (ahead - behind) / (2 * h)
+    assert float(grad[0].abs().max()) > 1e-3  # the crop's points do pull
+    torch.testing.assert_close(grad, numeric, rtol=1e-4, atol=1e-9)

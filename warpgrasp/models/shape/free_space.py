@@ -102,23 +102,46 @@ class FreeSpaceBatch:
     def penalty(self, points: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
         """Squared metric distance (S, M) by which camera-frame points (S, M, 3) of cloud
         ``owner`` (S,) reach into its free space: the pixel distance, bilinear in the
-        projection (so that it has a gradient), times depth over focal length; zero off the
-        image and behind the camera. Off the crop, the nearest border pixel's distance."""
+        projection, times depth over focal length; zero off the image and behind the camera.
+        Off the crop, the nearest border pixel's distance."""
+        return self.penalty_and_gradient(points, owner)[0]
+
+    def penalty_and_gradient(
+        self, points: torch.Tensor, owner: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``penalty`` (S, M) and its gradient with respect to the points (S, M, 3), by hand
+        rather than by autograd: the fit takes a step on it every iteration, and autograd
+        recorded and replayed the chain below op by op (the derivative is a dozen elementwise
+        products; a test checks it against central differences)."""
         fx, fy, cx, cy, u_lo, v_lo, u_hi, v_hi, w, w_2, h_2, per_px, offset = self._per_start(owner)
-        x, y, z_raw = points.unbind(-1)
+        x, y, z_raw = points.detach().unbind(-1)
         z = z_raw.clamp_min(1e-3)
         u = fx * x / z + cx
         v = fy * y / z + cy
-        with torch.no_grad():
-            seen = (z_raw > 1e-3) & (u >= u_lo) & (u < u_hi) & (v >= v_lo) & (v < v_hi)
-            # the cell (its top-left pixel) under each projection, inside the crop
-            j0 = torch.minimum(u.floor().clamp_min_(0.0), w_2)
-            i0 = torch.minimum(v.floor().clamp_min_(0.0), h_2)
-            # its row in the crop (exact in float32: a crop has far fewer than 2^24 pixels)
-            coef = self.table[torch.addcmul(j0, i0, w).long() + offset]  # (S, M, 4)
-        # position inside the cell; clamped to it off the crop (the border's distance)
-        fu = (u - j0).clamp(0.0, 1.0)
-        fv = (v - i0).clamp(0.0, 1.0)
-        c0, c1, c2, c3 = coef.unbind(-1)
-        dist = c0 + c1 * fu + fv * (c2 + c3 * fu)
-        return torch.where(seen, (dist * z * per_px).square(), 0.0)
+        seen = (z_raw > 1e-3) & (u >= u_lo) & (u < u_hi) & (v >= v_lo) & (v < v_hi)
+        # the cell (its top-left pixel) under each projection, inside the crop
+        j0 = torch.minimum(u.floor().clamp_min_(0.0), w_2)
+        i0 = torch.minimum(v.floor().clamp_min_(0.0), h_2)
+        # its row in the crop (exact in float32: a crop has far fewer than 2^24 pixels), read
+        # by index_select on the flat rows (2.5x faster than indexing by an (S, M) tensor:
+        # 0.20 against 0.51 ms at 202 x 300 points)
+        row = (torch.addcmul(j0, i0, w).long() + offset).reshape(-1)
+        c0, c1, c2, c3 = self.table.index_select(0, row).reshape(*u.shape, 4).unbind(-1)
+        # position inside the cell; clamped to it off the crop (the border's distance, flat)
+        fu_raw, fv_raw = u - j0, v - i0
+        fu, fv = fu_raw.clamp(0.0, 1.0), fv_raw.clamp(0.0, 1.0)
+        dist = c0 + c1 * fu + fv * (c2 + c3 * fu)  # pixels
+        metres = dist * z * per_px
+        pen = torch.where(seen, metres.square(), 0.0)
+        # d pen = 2·metres·per_px·(z·d dist + dist·dz), d dist = (c1 + c3·fv)·du + (c2 + c3·fu)·dv
+        g = torch.where(seen, 2.0 * metres * per_px, 0.0)
+        inside_u = (fu_raw >= 0.0) & (fu_raw <= 1.0)  # where the clamp passes the gradient on
+        inside_v = (fv_raw >= 0.0) & (fv_raw <= 1.0)
+        g_u = torch.where(inside_u, g * z * (c1 + c3 * fv), 0.0)
+        g_v = torch.where(inside_v, g * z * (c2 + c3 * fu), 0.0)
+        # u = fx·x/z + cx: du/dx = fx/z, du/dz = -(u - cx)/z (likewise v); g is 0 wherever the
+        # clamp of z to 1 mm acts, as nothing there is seen
+        g_x = g_u * fx / z
+        g_y = g_v * fy / z
+        g_z = g * dist - (g_u * (u - cx) + g_v * (v - cy)) / z
+        return pen, torch.stack([g_x, g_y, g_z], -1)
