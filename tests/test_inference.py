@@ -51,16 +51,105 @@ def known_instance(model, rng: np.random.Generator, rotation: np.ndarray):
     return mesh, pose, truth
 
 
+@pytest.mark.parametrize("mode", ["upright", "so3"])
+def test_the_objectives_gradient_is_autograds(mug_model, mode: str) -> None:
+    """The fit steps on a hand-written gradient of its objective with respect to the model
+    points: it must equal autograd's through the same terms (nearest-point fit, size, the
+    latent prior) and, through the whole parameter chain, the parameters' gradients (both
+    rotation parametrisations: yaw and tilt, and the 6D one of SO(3))."""
+    import torch
+
+    from warpgrasp.models.shape import inference
+
+    rng = np.random.default_rng(3)
+    cloud = procedural.partial_view(procedural.generate("mug", 10_001), 600, rng)
+    cloud = cloud - cloud.mean(0)
+    fitter = ShapeFitter(mug_model)
+    cfg = FitConfig(mode=mode, starts=12)  # type: ignore[arg-type]
+    params, fixed = fitter._init_starts(cloud, np.array([0.0, 0.0, 1.0]), rng, cfg, 8)
+    with torch.no_grad():  # starts away from zero, so that every term pulls
+        gen = torch.Generator().manual_seed(0)
+        for key in ("theta", "tilt", "r6"):
+            if key in params:
+                params[key].add_(0.1 * torch.randn(params[key].shape, generator=gen))
+        params["z"].normal_(0.0, 1.0, generator=gen)
+        params["scale"].uniform_(0.8, 1.2, generator=gen)
+        params["t"].normal_(0.0, 0.01, generator=gen)
+    n = len(fixed)
+    obs = inference._tensor(cloud[rng.choice(len(cloud), 250, replace=False)])  # K != M
+    st = inference._Starts(
+        params,
+        fixed,
+        torch.zeros(n, dtype=torch.long),
+        torch.zeros(n, dtype=torch.long),
+        obs[None].expand(n, -1, -1),
+    )
+    stack = inference._ModelStack([fitter])
+    idx = stack.subsample([np.random.default_rng(1)], 300)
+    loss = inference._loss(stack, st, idx, cfg)  # the hand-written gradient, into .grad
+    mine = {k: v.grad.clone() for k, v in st.params.items()}
+    for v in st.params.values():
+        v.grad = None
+    # autograd through the plain objective and the plain pose and shape, same nearest points
+    i = idx[0]
+    shape = fitter._canon[i] + (
+        (st.params["z"] * fitter._std) @ fitter._comp_rows[i].reshape(-1, 8).T
+    ).reshape(n, -1, 3)
+    rot = inference._rotation(st, cfg)
+    x = (shape * st.params["scale"][:, None]) @ rot.transpose(1, 2) + st.params["t"][:, None]
+    torch.testing.assert_close(x.detach(), stack.points(st, idx, cfg).x)
+    nn = inference.nearest_indices(st.obs, x.detach())
+    matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))
+    plain = (
+        (matched - st.obs).square().sum(-1).mean(-1)
+        + cfg.size_weight * x.square().sum(-1).amax(-1)
+        + cfg.latent_prior * st.params["z"].square().mean(-1)
+    )
+    torch.testing.assert_close(loss, plain.detach())
+    plain.sum().backward()
+    for k, v in st.params.items():
+        assert float(v.grad.abs().max()) > 0.0, k
+        torch.testing.assert_close(mine[k], v.grad, rtol=1e-4, atol=1e-7)
+    # the free-space term adds its weight times the mean reach's derivative: in a translation,
+    # the central difference of that mean (float64 penalty, the points moved as one)
+    from warpgrasp.models.shape.free_space import FreeSpace, FreeSpaceBatch
+
+    # a smooth distance image: a point that float32 puts in the next pixel's cell (the fit's
+    # rounding against the check's float64) then changes its slope a little, not at random
+    i, j = np.mgrid[0:160, 0:200]
+    dist = (20.0 + 15.0 * np.sin(i / 7.0) * np.cos(j / 9.0)).astype(np.float32)
+    free = FreeSpace(dist, 220, 160, 600.0, 600.0, 320.0, 240.0, 640, 480)
+    centre = torch.tensor([[0.0, 0.0, 0.7]])
+    for v in st.params.values():
+        v.grad = None
+    inference._loss(stack, st, idx, cfg, FreeSpaceBatch([free]), centre)
+    added = st.params["t"].grad - mine["t"]  # (S, 3)
+    x64 = stack.points(st, idx, cfg).x.double() + centre.double()
+    batch64 = FreeSpaceBatch([free], torch.float64)
+    numeric = torch.zeros(n, 3, dtype=torch.float64)
+    for axis in range(3):
+        step = torch.zeros(3, dtype=torch.float64)
+        step[axis] = 1e-10  # far from a cell's edge: kinks there
+        ahead = batch64.penalty(x64 + step, st.owner).mean(-1)
+        behind = batch64.penalty(x64 - step, st.owner).mean(-1)
+        numeric[:, axis] = cfg.free_space_weight * (ahead - behind) / 2e-10
+    assert float(numeric.abs().max()) > 1e-4  # the model points do reach into it
+    torch.testing.assert_close(added.double(), numeric, rtol=5e-5, atol=1e-7)  # measured 1.8e-5
+
+
 @pytest.mark.parametrize(
     "s, k, m",
-    [(3, 7, 5), (40, 300, 300), (2, 500, 2000), (1, 64, 1)],
+    [(3, 7, 5), (40, 300, 300), (2, 1200, 2000), (1, 64, 1)],
     ids=["tiny", "many-batches-per-chunk", "rows-per-chunk", "one-point"],
 )
 def test_nearest_indices_finds_the_nearest_point(s: int, k: int, m: int) -> None:
-    """Both chunkings give, per observed point, a model point as near as the true nearest
+    """Both chunkings (one batch's K x M above NN_CHUNK or not) give, per observed point, a model point as near as the true nearest
     (near-ties may pick another point, as near to 1.2e-4 of the distance at 2,000 points)."""
     import torch
 
+    from warpgrasp.models.shape.inference import NN_CHUNK
+
+    assert (k * m > NN_CHUNK) == (k == 1200)  # each chunking is exercised
     gen = torch.Generator().manual_seed(k * m)
     obs = 0.1 * torch.randn(s, k, 3, generator=gen)
     x = 0.1 * torch.randn(s, m, 3, generator=gen)

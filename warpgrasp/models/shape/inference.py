@@ -16,7 +16,8 @@ model point, plus ``beta · max |X|²`` against growing — with these changes, 
   successive halving;
 * coarse-to-fine: few points while many starts are alive, more for the survivors;
 * ``fit_batch`` runs many (model, cloud) pairs in one optimisation, so naming an object by
-  fitting every plausible category costs one set of steps, not one per category.
+  fitting every plausible category costs one set of steps, not one per category;
+* the gradient is written out (``_loss``), autograd left with the rotation's few small ops.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -156,10 +157,14 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=DTYPE)
 
 
-# Distances per chunk of the nearest-neighbour search: a chunk's (rows, M) block stays in cache.
-# Measured on the 2-core Xeon (120 starts x 300 x 300): one (S, K, M) block 32 ms, chunks of
-# 2^19 distances 11 ms; at 10 x 500 x 2000, 31 ms -> 7 ms.
-NN_CHUNK = 1 << 19
+# Distances per chunk of the nearest-neighbour search: a chunk's block (8 MB) stays in the last
+# level cache, and holds several pairs' (K, M) blocks, so that a step's search is a few
+# batched products rather than one per start. Measured on the 2-core Xeon (120 starts x 300
+# x 300): one (S, K, M) block (43 MB) 32 ms, chunks of 2^19 distances 11 ms. On the 2-core
+# AMD EPYC (32 MB L3), interleaved, median of 20 (starts x observed x model points):
+# 202 x 300 x 300 12.4 -> 9.0 ms, 38 x 300 x 1000 14.4 -> 5.2, 20 x 500 x 1000 6.9 -> 4.2
+# from 2^19 to 2^21 (2^22 and 2^23 slower again)
+NN_CHUNK = 1 << 21
 
 
 def nearest_indices(obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -213,11 +218,14 @@ def observed_distances(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[np.nd
     queried on as many threads as there are cores: scipy releases the GIL for both (measured
     on the 2-core Xeon, 60 trees of 11,000 points queried by 4,000: 253 ms on one thread, 139
     ms on two), where ``query(workers=2)`` parallelises only the query and competes with
-    torch's spinning OpenMP threads just after a step."""
+    torch's spinning OpenMP threads just after a step. Leaves of 32 points rather than 16:
+    the build is most of the cost, and 11,000 points build in 1.5 ms rather than 2.0 (the
+    query of 1,000 the same 1.0 ms; measured)."""
 
     def one(pair: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         model, observed = pair
-        return cKDTree(model, balanced_tree=False, compact_nodes=False).query(observed)[0]
+        tree = cKDTree(model, leafsize=32, balanced_tree=False, compact_nodes=False)
+        return tree.query(observed)[0]
 
     threads = min(len(pairs), os.cpu_count() or 1)
     if threads <= 1:
@@ -272,6 +280,17 @@ class _Starts:
                 p.grad = None
 
 
+class _Points(NamedTuple):
+    """A step's model points and what their backward pass needs."""
+
+    x: torch.Tensor  # (S, M, 3) in the cloud's (centred) frame, detached
+    shape: torch.Tensor  # (S, M, 3) canonical, before scale and pose
+    rot: torch.Tensor  # (S, 3, 3), in autograd's graph of the rotation parameters
+    # per model in the batch: its index, its starts (consecutive), its PCA rows at the step's
+    # indices (M * 3, L)
+    groups: list[tuple[int, int, torch.Tensor]]
+
+
 class _ModelStack:
     """One or more category models whose starts share every optimisation step (one step's
     dispatch costs about 2 ms on a CPU, as much as the arithmetic of a small batch: measured
@@ -290,13 +309,14 @@ class _ModelStack:
             np.stack([r.choice(n, m, replace=False) for r, n in zip(rngs, self.sizes, strict=True)])
         )
 
-    def points(self, st: _Starts, idx: torch.Tensor, cfg: FitConfig) -> torch.Tensor:
-        """Model points at canonical indices idx (C, M) for every start: (S, M, 3). The starts
-        are grouped by model (``fit_batch`` orders them so), and each group is computed as a fit
-        of that model alone computes it (a pair's result depends on the batch only through BLAS
-        rounding; see the test)."""
-        p = st.params
-        shapes = []
+    def points(self, st: _Starts, idx: torch.Tensor, cfg: FitConfig) -> _Points:
+        """Model points at canonical indices idx (C, M) for every start: (S, M, 3), with what
+        ``backward`` needs. The starts are grouped by model (``fit_batch`` orders them so), and
+        each group is computed as a fit of that model alone computes it (a pair's result
+        depends on the batch only through BLAS rounding; see the test)."""
+        p = {k: v.detach() for k, v in st.params.items()}
+        shapes: list[torch.Tensor] = []
+        groups: list[tuple[int, int, torch.Tensor]] = []
         start = 0
         for c, count in enumerate(torch.bincount(st.model, minlength=len(self.fitters)).tolist()):
             if count == 0:
@@ -304,13 +324,44 @@ class _ModelStack:
             f = self.fitters[c]
             lat = f.model.num_components
             zs = p["z"][start : start + count, :lat] * f._std  # (S_c, L) latent in model units
-            basis = f._comp_rows[idx[c]].reshape(-1, lat)  # (M * 3, L)
+            # index_select: 2.5x faster than indexing by a tensor (measured on the free space's)
+            basis = f._comp_rows.index_select(0, idx[c]).reshape(-1, lat)  # (M * 3, L)
             offsets = (zs @ basis.T).reshape(count, -1, 3)  # (S_c, M, 3)
-            shapes.append(f._canon[idx[c]] + offsets)
+            shapes.append(f._canon.index_select(0, idx[c]) + offsets)
+            groups.append((c, count, basis))
             start += count
         shape = shapes[0] if len(shapes) == 1 else torch.cat(shapes)
-        rot = _rotation(st, cfg)
-        return (shape * p["scale"][:, None, :]) @ rot.transpose(1, 2) + p["t"][:, None, :]
+        rot = _rotation(st, cfg)  # (S, 3, 3), in autograd's graph of the rotation parameters
+        x = (shape * p["scale"][:, None, :]) @ rot.detach().transpose(1, 2) + p["t"][:, None, :]
+        return _Points(x, shape, rot, groups)
+
+    def backward(self, st: _Starts, pts: _Points, grad_x: torch.Tensor) -> None:
+        """Accumulate the start parameters' gradients from the points' (S, M, 3), by hand down
+        to the rotation, by autograd through the rotation's few small (S, 3, 3) ops (through
+        autograd, this chain's backward pass was an eighth of tabletop_00's naming fits)."""
+        p = st.params
+        rot = pts.rot.detach()
+        scale = p["scale"].detach()
+        # x = (shape · scale) Rᵀ + t
+        grad_y = grad_x @ rot  # (S, M, 3), the gradient of y = shape · scale
+        grads = {
+            "t": grad_x.sum(1),
+            "scale": (grad_y * pts.shape).sum(1),
+        }
+        grad_rot = grad_x.transpose(1, 2) @ (pts.shape * scale[:, None, :])  # (S, 3, 3)
+        grad_shape = grad_y * scale[:, None, :]
+        grad_z = torch.zeros_like(p["z"])
+        start = 0
+        for c, count, basis in pts.groups:  # offsets = (z · std) basisᵀ, per model's starts
+            f = self.fitters[c]
+            g = grad_shape[start : start + count].reshape(count, -1) @ basis  # (S_c, L)
+            grad_z[start : start + count, : f.model.num_components] = g * f._std
+            start += count
+        grads["z"] = grad_z
+        for k, g in grads.items():
+            before = p[k].grad
+            p[k].grad = g if before is None else before + g
+        pts.rot.backward(grad_rot)
 
     def all_points(self, st: _Starts, rot: torch.Tensor, s_i: int) -> np.ndarray:
         """Every canonical point of start s_i's model, fitted (N, 3); ``rot``: its rotation."""
@@ -338,26 +389,56 @@ def _loss(
     cfg: FitConfig,
     free: FreeSpaceBatch | None = None,
     centres: torch.Tensor | None = None,
+    backward: bool = True,
 ) -> torch.Tensor:
     """Per-start objective (S,) on each start's observed points and the model indices idx;
-    ``free`` with the clouds' ``centres`` (B, 3) adds the free-space term."""
-    x = stack.points(st, idx, cfg)  # (S, M, 3)
-    out = _fit_terms(x, st, cfg)
+    ``free`` with the clouds' ``centres`` (B, 3) adds the free-space term. With ``backward``,
+    its gradient is accumulated into the start parameters' ``.grad``.
+
+    The gradient is written out (``_objective`` with respect to the model points, then
+    ``_ModelStack.backward`` down to the parameters) and only the rotation's few small ops go
+    through autograd, which recorded and replayed the rest op by op (a gather's scatter, the
+    free-space projection, the pose and shape). Measured on tabletop_00's naming fits,
+    interleaved in one process: 2.34 -> 1.69 s median, with the larger search chunks and
+    index_select; the names the same on four draws of the annotated frames' clouds. Tests
+    check the gradient against autograd's."""
+    pts = stack.points(st, idx, cfg)
+    loss, grad_x = _objective(pts.x, st, cfg, free, centres)
+    if backward:
+        stack.backward(st, pts, grad_x)
+        z = st.params["z"]
+        assert z.grad is not None
+        z.grad.add_(z.detach(), alpha=2.0 * cfg.latent_prior / z.shape[1])  # mean(z²)'s
+    return loss
+
+
+def _objective(
+    x: torch.Tensor,
+    st: _Starts,
+    cfg: FitConfig,
+    free: FreeSpaceBatch | None,
+    centres: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's objective per start (S,): observed -> nearest model point, size, latent
+    prior, and the free-space reach, with its gradient with respect to the model points x
+    (S, M, 3) (the prior's, in the latent alone, is the caller's)."""
+    s, m, _ = x.shape
+    k = st.obs.shape[1]
+    nn = nearest_indices(st.obs, x)  # (S, K) nearest model point per observed point
+    gather_at = nn[..., None].expand(-1, -1, 3)
+    residual = torch.gather(x, 1, gather_at) - st.obs  # (S, K, 3)
+    fit = residual.square().sum(-1).mean(-1)
+    grad = torch.zeros_like(x).scatter_add_(1, gather_at, residual * (2.0 / k))
+    reach2, far = x.square().sum(-1).max(-1)  # size: the farthest point's squared reach
+    rows = torch.arange(s)
+    grad[rows, far] += (2.0 * cfg.size_weight) * x[rows, far]
+    prior = st.params["z"].detach().square().mean(-1)
+    out = fit + cfg.size_weight * reach2 + cfg.latent_prior * prior
     if free is not None and centres is not None and free.any and cfg.free_space_weight > 0:
-        reach = free.penalty(x + centres[st.owner][:, None, :], st.owner)  # (S, M)
+        reach, grad_reach = free.penalty_and_gradient(x + centres[st.owner][:, None, :], st.owner)
         out = out + cfg.free_space_weight * reach.mean(-1)
-    return out
-
-
-def _fit_terms(x: torch.Tensor, st: _Starts, cfg: FitConfig) -> torch.Tensor:
-    """The paper's objective per start (S,): observed -> nearest model point, size, prior."""
-    with torch.no_grad():  # nearest model point per observed point; no gradient needed
-        nn = nearest_indices(st.obs, x.detach())  # (S, K)
-    matched = torch.gather(x, 1, nn[..., None].expand(-1, -1, 3))  # (S, K, 3)
-    fit = (matched - st.obs).square().sum(-1).mean(-1)
-    size = x.square().sum(-1).amax(-1)
-    prior = st.params["z"].square().mean(-1)
-    return fit + cfg.size_weight * size + cfg.latent_prior * prior
+        grad.add_(grad_reach, alpha=cfg.free_space_weight / m)
+    return out, grad
 
 
 class ShapeFitter:
@@ -687,23 +768,19 @@ def fit_batch(
     alive = starts
     for step in range(1, cfg.coarse_steps + 1):
         loss = _loss(stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra)
-        loss.sum().backward()
         st.adam(cfg.lr)
         if step in prune_at:
             alive = max(cfg.survivors, (alive + 1) // 2)
             prune(loss, alive, step)
     if alive > cfg.survivors:
+        idx = stack.subsample(model_rngs, cfg.coarse_model_points)
         with torch.no_grad():
-            loss = _loss(
-                stack, st, stack.subsample(model_rngs, cfg.coarse_model_points), cfg, *extra
-            )
+            loss = _loss(stack, st, idx, cfg, *extra, backward=False)
         prune(loss, cfg.survivors, cfg.coarse_steps)
     # fine stage: more model points, smaller steps
     st.reset_moments()
     for _ in range(cfg.fine_steps):
-        _loss(
-            stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg, *extra
-        ).sum().backward()
+        _loss(stack, st, stack.subsample(model_rngs, cfg.fine_model_points), cfg, *extra)
         st.adam(cfg.lr * 0.5)
     with torch.no_grad():
         rot = _rotation(st, cfg)
