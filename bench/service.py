@@ -48,6 +48,19 @@ def narrowest_width(obj: dict) -> float:
     return float(np.ptp(local[:, :2], axis=0).min())
 
 
+def machine_speed_ms(folder: Path) -> float:
+    """The perception bench's machine-speed baseline: back-projecting the frame's depth (median
+    of 20, ms), to say what state the machine was in. It is memory-bound and swings more than
+    the request does (measured on one AMD EPYC: 3-20 ms, while tabletop_00's request took
+    2.5-3.1 s), so it tells a slow phase from a fast one, not by how much."""
+    from bench.perception import timed
+    from warpgrasp.frames import RGBDFrame
+    from warpgrasp.pipelines.clouds import backproject
+
+    frame = RGBDFrame.load(folder)
+    return 1000 * timed(lambda: backproject(frame.depth_m, frame.camera), repeats=20)
+
+
 def payload(folder: Path) -> dict:
     return {
         "files": {
@@ -76,6 +89,7 @@ def main() -> None:
             httpx.get(f"{url}/healthz")
         health_ms = (time.perf_counter() - t0) / 20 * 1000
         stroke_mm = 1000 * httpx.get(f"{url}/v1/models").json()["gripper"]["stroke_m"]
+        speed_ms = [machine_speed_ms(frames[0])]  # while the server idles
         rows, requests = [], 0
         for folder in frames:
             lat, stages, objs, grasps = [], [], 0, 0
@@ -110,6 +124,7 @@ def main() -> None:
             )
             print(rows[-1], flush=True)
         rss.append((f"after {requests} requests", rss_mb(pid)))
+        speed_ms.append(machine_speed_ms(frames[0]))
         codes: dict[int, int] = {}
         lock = threading.Lock()
         stop = time.monotonic() + args.soak_s
@@ -155,7 +170,7 @@ def main() -> None:
         f"{codes.get(200, 0) / soak_s:.2f} successful frames/s"
     )
     mem = ", ".join(f"{k}: {v:.0f} MiB" for k, v in rss)
-    print(text, soak, mem, sep="\n")
+    print(text, soak, mem, f"machine speed {speed_ms[0]:.1f} / {speed_ms[1]:.1f} ms", sep="\n")
     write_section(
         "service",
         f"""## Service end to end (`bench/service.py`)
@@ -164,9 +179,12 @@ Machine: {machine()}.
 A real `warpgrasp serve` (1 worker, queue 2) on 127.0.0.1, embedded default, the real frames
 posted {args.repeats} times each; every object is named and fitted (or called unknown and given
 its box) and offered grasps; the last column lists any without one, with its narrowest
-horizontal width (the gripper opens {stroke_mm:.0f} mm). Baseline in the same
-run: `GET /healthz` takes {health_ms:.1f} ms. Targets: median at most 3 s per frame; no errors but
-503s under 4 concurrent clients; resident memory under 2.5 GiB.
+horizontal width (the gripper opens {stroke_mm:.0f} mm). Baselines in the same
+run: `GET /healthz` takes {health_ms:.1f} ms; the machine's speed, as the perception bench
+reads it (back-projecting {frames[0].name}'s depth, the server idle), {speed_ms[0]:.1f} ms before
+the requests and {speed_ms[1]:.1f} ms after them: memory-bound, it swings more than the
+requests do, but tells a slow phase of the machine from a fast one. Targets: median at most
+3 s per frame; no errors but 503s under 4 concurrent clients; resident memory under 2.5 GiB.
 
 {text}
 
