@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 
 pytest.importorskip("pybullet", reason="pybullet is the sim extra: pip install 'warpgrasp[sim]'")
 
@@ -36,3 +37,30 @@ def test_bottle_in_a_box_verdicts() -> None:
     radius = float(bottle.extents[0]) / 2
     laid = sim.trial(box_pose, _pose(lying, [0.0, 0.0, box_pose[2, 3] + floor + radius + 0.003]))
     assert not laid.success and laid.reason == "tilted", laid
+
+
+def test_a_mug_hung_by_its_handle_on_a_branch_hangs() -> None:
+    """The simulated mug keeps its handle's hole: at the grasping default V-HACD shut this
+    mug's hole entirely, and a mug hung right on a branch failed as interpenetrating."""
+    from warpgrasp.models.zoo.place_demos import _hole
+
+    mug = procedural.generate("mug", procedural.HELD_OUT_SEED_START + 3)
+    rise = np.radians(20.0)
+    d = np.array([np.cos(rise), 0.0, np.sin(rise)])  # the branch, rising from the post
+    root = np.array([0.0, 0.0, 0.25])
+    tree = trimesh.util.concatenate(
+        [
+            trimesh.creation.cylinder(0.07, 0.015, transform=_pose(np.eye(3), [0, 0, 0.0075])),
+            trimesh.creation.cylinder(0.012, 0.3, transform=_pose(np.eye(3), [0, 0, 0.15])),
+            trimesh.creation.cylinder(0.0045, segment=[root, root + 0.1 * d]),
+        ]
+    )
+    sim = PlacementSimulator(mug, tree)
+    up = np.cross(np.cross(d, [0.0, 0.0, 1.0]), d)
+    up /= np.linalg.norm(up)
+    rot = np.column_stack([up, d, np.cross(up, d)])  # the handle up, the hole along the branch
+    hole = _hole(np.asarray(trimesh.sample.sample_surface(mug, 20000, seed=0)[0]))
+    hung = sim.trial(np.eye(4), _pose(rot, root + 0.06 * d - rot @ hole))
+    assert hung.success and hung.reason == "placed", hung
+    beside = sim.trial(np.eye(4), _pose(rot, root + 0.06 * d - rot @ hole + [0.0, 0.04, 0.0]))
+    assert not beside.success and beside.reason == "fell off", beside

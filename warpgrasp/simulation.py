@@ -93,13 +93,17 @@ def _quiet() -> Iterator[None]:
             os.close(fd)
 
 
-def convex_parts(mesh: trimesh.Trimesh) -> Path:
-    """A V-HACD decomposition of ``mesh`` as an .obj of convex parts, cached by content."""
+VHACD_RESOLUTION = 100_000  # voxels: enough for grasping (an object's outside is what a pad meets)
+
+
+def convex_parts(mesh: trimesh.Trimesh, resolution: int = VHACD_RESOLUTION) -> Path:
+    """A V-HACD decomposition of ``mesh`` as an .obj of convex parts, cached by content and
+    ``resolution`` (voxels; finer keeps holes open, at about 20 s a mug for 1,000,000)."""
     key = hashlib.sha1(
         np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
         + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
     ).hexdigest()[:16]
-    out = CACHE / f"{key}.obj"
+    out = CACHE / (f"{key}.obj" if resolution == VHACD_RESOLUTION else f"{key}-{resolution}.obj")
     if out.is_file():
         return out
     CACHE.mkdir(parents=True, exist_ok=True)
@@ -111,8 +115,9 @@ def convex_parts(mesh: trimesh.Trimesh) -> Path:
         with _quiet():
             client = pb.connect(pb.DIRECT)
             pb.vhacd(
-                str(src), str(part), str(Path(tmp) / "log.txt"), resolution=100000,
-                maxNumVerticesPerCH=32, physicsClientId=client,
+                str(src), str(part), str(Path(tmp) / "log.txt"), resolution=resolution,
+                maxNumVerticesPerCH=32 if resolution == VHACD_RESOLUTION else 64,
+                physicsClientId=client,
             )  # fmt: skip
             pb.disconnect(client)
         part.replace(out)
