@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from warpgrasp.models.placing.demonstration import PlaceDemonstration, PlaceDemonstrationError
-from warpgrasp.models.placing.predict import _on_seen_rod
+from warpgrasp.models.placing.predict import _on_seen_rod, predict_placement
 from warpgrasp.models.placing.rods import (
     CLEARANCE_M,
     Rod,
@@ -20,7 +20,8 @@ from warpgrasp.models.placing.rods import (
     threading_offset,
 )
 from warpgrasp.models.shape.rotations import align_vectors, axis_angle
-from warpgrasp.models.zoo.place_demos import load_bundled_placements
+from warpgrasp.models.zoo import load_model
+from warpgrasp.models.zoo.place_demos import _hole, load_bundled_placements
 
 UP = np.array([0.0, 0.0, 1.0])
 BRANCH_R = 0.0045
@@ -140,7 +141,9 @@ def test_a_ring_off_centre_is_threaded_with_room_for_the_rod():
     offset = threading_offset(ring, rod)
     assert abs(offset @ rod.direction) < 1e-9  # across the rod only
     assert rod.distance(ring + offset).min() >= BRANCH_R + CLEARANCE_M - 0.0005
-    assert np.linalg.norm(offset) < 0.0045  # the least move: 3.5 mm, on a 1 mm grid
+    # the rod through the middle of the hole (the most room), not just clear of its side:
+    # 6 mm across, to within the 1 mm grid
+    assert rod.distance((at + 0.006 * across + offset)[None])[0] < 0.0011
 
 
 def test_a_ring_away_from_the_rod_is_left_where_it_is():
@@ -212,3 +215,39 @@ def test_a_demonstration_on_a_branch_is_carried_to_the_branch_seen():
         is None
     )
     assert _on_seen_rod(demo, fit, None) is None
+
+
+def _canonical_fit(category: str, pose: np.ndarray) -> SimpleNamespace:
+    """A category's mean shape as a fit at ``pose`` (no warp: the fit of its own canonical)."""
+    model = load_model(category)
+    verts, faces = model.instance_mesh()
+    moved = lambda p: p @ pose[:3, :3].T + pose[:3, 3]  # noqa: E731
+    return SimpleNamespace(
+        pose=pose, mode="upright", completed=moved(model.instance_points()),
+        vertices=moved(verts), faces=faces,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("rise_deg", [15.0, 40.0])
+def test_a_mug_is_hung_along_the_branch_seen_whatever_its_rise(rise_deg):
+    """The bundled demonstration's branch rises 12 degrees, procedural ones 15-45: a mug kept
+    at the demonstrated attitude about the vertical went onto rods 4-34 degrees across its
+    hole (20 held-out trees, clean clouds, SYNTHETIC) and fell off or jammed; carried with the
+    seen rod, its hole's axis lies along the branch and the branch passes through the hole."""
+    demo = next(d for d in load_bundled_placements() if d.name == "mug_on_tree")
+    tree = _tree([(0.22, 0.0, rise_deg), (0.17, 150.0, 25.0)])
+    parent = _canonical_fit("mug_tree", np.eye(4))
+    child_pose = np.eye(4)
+    child_pose[:3, :3] = axis_angle(UP, 2.0)
+    child_pose[:3, 3] = [0.3, 0.1, 0.05]
+    child = _canonical_fit("mug", child_pose)
+    placed = predict_placement(demo, child, parent, parent_observed=_cloud(tree, 20000))
+    branch = Rod(np.array([0.0, 0.0, 0.22]), _direction(0.0, rise_deg), 0.1, BRANCH_R)
+    hole_axis = placed.pose[:3, 1]  # the demonstration threads the mug's y axis on the branch
+    # measured 0.1 and 0.4 degrees (kept at the demonstrated attitude: 3.3 and 28), the
+    # hole's middle 4.6 and 4.7 mm from the branch's axis (19 mm at 40 degrees before)
+    angle = min(_angle_deg(hole_axis, branch.direction), _angle_deg(-hole_axis, branch.direction))
+    assert angle < 1.5
+    hole = placed.pose[:3, :3] @ _hole(load_model("mug").instance_points()) + placed.pose[:3, 3]
+    assert branch.distance(hole[None])[0] < 0.010
+    assert 0.01 < branch.along(hole[None])[0] < 0.1

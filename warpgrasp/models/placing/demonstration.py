@@ -280,11 +280,14 @@ def transfer_placement(
     parent_completed: np.ndarray,
     parent_pose: np.ndarray,
     upright: bool = False,
+    attitude: np.ndarray | None = None,
 ) -> PlacementPrediction:
     """Where the new child goes on the new parent (both fitted, in one frame). ``upright``
     (a parent standing on the table, fitted upright): the child keeps the attitude the
     demonstration gave it against the parent's vertical axis, and only its turn about that
-    axis and its position are fitted (:func:`kabsch_about`)."""
+    axis and its position are fitted (:func:`kabsch_about`). ``attitude`` (3, 3), where the
+    caller knows the child's rotation already (hung on a rod seen in the frame): only the
+    position is fitted."""
     if demo.child_neighbours.max() >= len(child_completed):
         raise PlaceDemonstrationError(
             f"placement demonstration {demo.name!r} indexes child point "
@@ -300,7 +303,11 @@ def transfer_placement(
         axis=1
     )  # (P, 3), child frame
     target = np.asarray(parent_completed, np.float64)[demo.parent_indices]  # (P, 3)
-    if upright:
+    if attitude is not None:
+        pose = np.eye(4)
+        pose[:3, :3] = attitude
+        pose[:3, 3] = target.mean(0) - attitude @ virtual.mean(0)
+    elif upright:
         parent_rot = np.asarray(parent_pose, np.float64)[:3, :3]
         attitude = parent_rot @ demo.child_in_parent[:3, :3]  # the demonstrated one, here
         pose = kabsch_about(virtual, target, attitude, parent_rot[:, 2])

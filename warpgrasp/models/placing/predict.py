@@ -61,6 +61,7 @@ class RodAnchor:
     demo: PlaceDemonstration  # the demonstration's pairs on the rod only
     parent_points: np.ndarray  # (N, 3) the fitted parent's points, those pairs' carried
     rod: Rod  # the rod seen, in the frame
+    move: np.ndarray  # (4, 4) the demonstrated rod's frame (parent frame) onto the seen rod's
 
 
 def _on_seen_rod(
@@ -88,7 +89,7 @@ def _on_seen_rod(
         parent_indices=demo.parent_indices[keep],
         parent_points=demo.parent_points[keep],
     )
-    return RodAnchor(on_rod, points, seen)
+    return RodAnchor(on_rod, points, seen, move)
 
 
 def predict_placement(
@@ -104,13 +105,23 @@ def predict_placement(
     for a demonstration on a rod, carried to the rod seen in ``parent_observed``)."""
     t0 = time.perf_counter()
     anchor = _on_seen_rod(demo, parent, parent_observed)
+    attitude = None
     if anchor is not None:
         demo, parent_points = anchor.demo, anchor.parent_points
+        # hung as demonstrated against the rod: the attitude turns with the seen rod's rise
+        # and heading, not only with the fitted tree's yaw
+        attitude = anchor.move[:3, :3] @ demo.child_in_parent[:3, :3]
     else:
         parent_points = _aligned(parent, demo.parent_indices, parent_observed)
     child_points = _aligned(child, demo.child_neighbours, child_observed)
     pred = transfer_placement(
-        demo, child_points, child.pose, parent_points, parent.pose, parent.mode == "upright"
+        demo,
+        child_points,
+        child.pose,
+        parent_points,
+        parent.pose,
+        parent.mode == "upright",
+        attitude,
     )
     seconds = time.perf_counter() - t0
     motion, pose, pre = pred.motion, pred.pose, pred.pre_place

@@ -252,5 +252,8 @@ def threading_offset(
     ok = ringed & (room >= rod.radius_m + CLEARANCE_M)
     if not ok.any():
         return np.zeros(3)
-    best = grid[ok][int(np.argmin(np.linalg.norm(grid[ok], axis=1)))]
+    # the most room, not the least shift: the fitted handle is a few millimetres off the real
+    # one, and a rod put just clear of the fitted handle went through the real one
+    shift = np.linalg.norm(grid[ok], axis=1)
+    best = grid[ok][int(np.argmax(room[ok] - 0.05 * shift))]
     return -(best[0] * e1 + best[1] * e2)  # the child moves, not the rod: the other way
