@@ -287,7 +287,10 @@ original), "refined" adds the overlap refinement; "clear" also needs the real me
 by at most {CLEAR_M * 1000:.0f} mm at release. Rates with 95% Wilson intervals; ms: placement
 prediction after the fits, median (transfer / transfer + refinement); fit s: both fits, median.
 The original's figures (its own simulation, one demonstration, upright / tilted): mug on tree
-86 / 83, bowl on mug 82 / 84, bottle in box 62 / 60.
+86 / 83, bowl on mug 82 / 84, bottle in box 62 / 60. Since 2026-12-21 the child collides
+through finer convex parts (V-HACD at 1,000,000 voxels: at the grasping default a mug's handle
+hole was shut): figures before that date were measured in a simulation that failed mugs hung
+right, and compare with these only roughly.
 
 {table(CLEAN_COLUMNS, rows) if rows else "(not run)"}
 
