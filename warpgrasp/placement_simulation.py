@@ -6,10 +6,10 @@ test is the original's flip: turn the pair upside down (here: reverse gravity, t
 fixed, friction off) and they must come apart; pieces stuck inside one another do not.
 
 Objects collide through their V-HACD convex parts (``simulation.convex_parts``, cached); the
-child's at CHILD_RESOLUTION, because at the grasping default the parts close a mug's handle
+child's finer (CHILD_PARTS), because at the grasping default the parts close a mug's handle
 hole: on 5 held-out procedural mugs, 3 holes were shut entirely and the other two kept 18% and
-51% of the free cells of a probe grid across it (1,000,000 voxels: 45-91%), so a mug hung right on a branch
-failed the flip test for a hole the real mesh does not have.
+51% of the free cells of a probe grid across it (1,000,000 voxels: 45-91%), so a mug hung
+right on a branch failed the flip test for a hole the real mesh does not have.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import trimesh
 from .models.shape.rotations import matrix_to_quaternion_xyzw
 from .simulation import _pb, _quiet, convex_parts
 
-CHILD_RESOLUTION = 1_000_000  # V-HACD voxels for the child (its holes stay open)
+# V-HACD settings for the child: voxels and vertices a part (its holes stay open)
+CHILD_PARTS = {"resolution": 1_000_000, "hull_vertices": 64}
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ class PlacementSimulator:
     ):
         self.child, self.parent = child, parent
         self.config = config or PlaceTrialConfig()
-        self.child_parts = convex_parts(child, CHILD_RESOLUTION)
+        self.child_parts = convex_parts(child, **CHILD_PARTS)
         self.parent_parts = convex_parts(parent)
 
     def trial(self, parent_pose: np.ndarray, child_pose: np.ndarray) -> PlaceTrialResult:

@@ -94,16 +94,22 @@ def _quiet() -> Iterator[None]:
 
 
 VHACD_RESOLUTION = 100_000  # voxels: enough for grasping (an object's outside is what a pad meets)
+VHACD_HULL_VERTICES = 32  # at most this many vertices a convex part
 
 
-def convex_parts(mesh: trimesh.Trimesh, resolution: int = VHACD_RESOLUTION) -> Path:
+def convex_parts(
+    mesh: trimesh.Trimesh,
+    resolution: int = VHACD_RESOLUTION,
+    hull_vertices: int = VHACD_HULL_VERTICES,
+) -> Path:
     """A V-HACD decomposition of ``mesh`` as an .obj of convex parts, cached by content and
-    ``resolution`` (voxels; finer keeps holes open, at about 20 s a mug for 1,000,000)."""
+    settings (``resolution`` in voxels: finer keeps holes open, at about 20 s a mug for
+    1,000,000)."""
     key = hashlib.sha1(
         np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
         + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
     ).hexdigest()[:16]
-    out = CACHE / (f"{key}.obj" if resolution == VHACD_RESOLUTION else f"{key}-{resolution}.obj")
+    out = CACHE / f"{key}-{resolution}-{hull_vertices}.obj"
     if out.is_file():
         return out
     CACHE.mkdir(parents=True, exist_ok=True)
@@ -116,8 +122,7 @@ def convex_parts(mesh: trimesh.Trimesh, resolution: int = VHACD_RESOLUTION) -> P
             client = pb.connect(pb.DIRECT)
             pb.vhacd(
                 str(src), str(part), str(Path(tmp) / "log.txt"), resolution=resolution,
-                maxNumVerticesPerCH=32 if resolution == VHACD_RESOLUTION else 64,
-                physicsClientId=client,
+                maxNumVerticesPerCH=hull_vertices, physicsClientId=client,
             )  # fmt: skip
             pb.disconnect(client)
         part.replace(out)

@@ -203,6 +203,9 @@ HOLE_SLAB_M = 0.02  # ... and this far along the rod from where they ring it
 CLEARANCE_M = 0.002  # room left around the rod
 SECTORS = 8  # the rod is inside a ring that has points in every one of these directions
 THREAD_REACH_M = 0.02
+# of two shifts that leave the rod threaded, the one with more room wins, less 5% of the
+# extra shift (room is a clearance in metres; the term only breaks near-ties)
+SHIFT_COST = 0.05
 
 
 def threading_offset(
@@ -255,5 +258,5 @@ def threading_offset(
     # the most room, not the least shift: the fitted handle is a few millimetres off the real
     # one, and a rod put just clear of the fitted handle went through the real one
     shift = np.linalg.norm(grid[ok], axis=1)
-    best = grid[ok][int(np.argmax(room[ok] - 0.05 * shift))]
+    best = grid[ok][int(np.argmax(room[ok] - SHIFT_COST * shift))]
     return -(best[0] * e1 + best[1] * e2)  # the child moves, not the rod: the other way
