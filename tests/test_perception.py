@@ -35,6 +35,37 @@ def test_dbscan_cleaning_drops_planted_outliers_and_keeps_the_object() -> None:
     assert not keep[n:].any()
 
 
+def patch(centre: tuple[float, float, float], size: float, step: float = 0.002) -> np.ndarray:
+    """A square patch of points facing the camera, ``size`` metres wide, ``step`` apart."""
+    g = np.arange(0.0, size, step)
+    u, v = np.meshgrid(g, g)
+    return np.column_stack([u.ravel(), v.ravel(), np.zeros(u.size)]) + np.asarray(centre)
+
+
+def test_pieces_of_one_object_parted_by_missing_depth_are_kept_together() -> None:
+    # a mug seen from above, its rim without depth: the outer wall with its handle, and 15 mm
+    # behind it the inside; a small piece 10 mm beside the wall (its handle, cut off); a
+    # neighbour's patch 6 cm away and a few specks near it stay out
+    wall = patch((0.0, 0.0, 0.70), 0.05)
+    inside = patch((0.0, -0.03, 0.715), 0.04)  # 15 mm deeper than the wall, as big
+    handle = patch((0.06, 0.02, 0.70), 0.02)  # 100 points: 16% of the wall's
+    neighbour = patch((0.11, 0.0, 0.70), 0.03)  # 6 cm past the wall's edge
+    specks = patch((0.0, 0.06, 0.70), 0.004)  # 4 points, 10 mm beyond the wall's top edge
+    parts = [wall, inside, handle, neighbour, specks]
+    pts = np.vstack(parts)
+    owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+    kept = np.bincount(owner[clean_cloud(pts, D435_640)], minlength=len(parts))
+    share = kept / [len(p) for p in parts]
+    # measured: 98%, 97% and 88% kept (the outlier test takes a small piece's edges)
+    assert share[0] > 0.94 and share[1] > 0.94 and share[2] > 0.75
+    assert share[3] == 0 and share[4] == 0
+    # the dominant piece alone without the join: the handle and the inside are lost
+    alone = np.bincount(
+        owner[clean_cloud(pts, D435_640, CloudConfig(join_min_share=None))], minlength=len(parts)
+    )
+    assert alone[1] == 0 and alone[2] == 0
+
+
 def test_cleaning_caps_a_big_object_at_max_points_and_still_drops_its_outliers() -> None:
     rng = np.random.default_rng(1)
     # a 20 x 20 cm plate 70 cm away, 1 mm apart (40,000 points), and 30 points 2 cm above it

@@ -1,5 +1,6 @@
 """From masked depth to clean per-object clouds: back-projection, flying-pixel removal, voxel
-downsampling, DBSCAN (dominant cluster) and statistical outlier removal."""
+downsampling, DBSCAN (the dominant cluster and the sizeable pieces beside it) and statistical
+outlier removal."""
 
 from __future__ import annotations
 
@@ -22,6 +23,11 @@ class CloudConfig:
     voxel_m: float | None = None  # None: about two pixels' footprint at the object's depth
     dbscan_eps_voxels: float = 2.5
     dbscan_min_points: int = 8
+    # clusters beside the dominant one kept with it: at least this share of its voxels, at most
+    # this far from it (a mug's inside and its outer wall, parted by the rim's missing depth;
+    # see joined_clusters). None: the dominant cluster alone.
+    join_min_share: float | None = 0.03
+    join_gap_m: float = 0.025
     outlier_neighbours: int = 16
     outlier_std: float = 2.5
     max_points: int = 4000
@@ -113,6 +119,37 @@ def remove_statistical_outliers(
     return mean <= mean.mean() + std_ratio * mean.std()
 
 
+def joined_clusters(centres: np.ndarray, labels: np.ndarray, config: CloudConfig) -> np.ndarray:
+    """Which voxels (V,) to keep: the dominant DBSCAN cluster's, and those of any other cluster
+    of at least ``join_min_share`` of its size within ``join_gap_m`` of it: parts of the object
+    that missing depth parted from it. The mask's erosion also eats into the pixels around
+    missing depth, and a mug's rim seen from above has none: on rendered mug-on-tree frames
+    (SYNTHETIC) DBSCAN split the mug into its inside and its outer wall with the handle
+    (598 / 644, 1095 / 945, 1140 / 910 voxels, 12-22 mm apart) or cut the handle off (140
+    voxels, 6 mm), and the dominant piece alone gave the fit no handle: yaw errors of 90-150
+    degrees with the handle in view. On the annotated real frames two objects gain a piece
+    (737 voxels beside 1,310, 454 beside 3,161) and no name changes; the pieces left out
+    there are specks (under 3%) or 4-10 cm away."""
+    from scipy.spatial import cKDTree
+
+    sizes = np.bincount(labels[labels >= 0])
+    dominant = int(sizes.argmax())
+    keep = labels == dominant
+    if config.join_min_share is None:
+        return keep
+    big = np.flatnonzero(sizes >= config.join_min_share * sizes[dominant])
+    others = [k for k in big if k != dominant]
+    if not others:
+        return keep
+    tree = cKDTree(centres[keep])
+    for k in others:
+        mine = labels == k
+        gap = tree.query(centres[mine], distance_upper_bound=config.join_gap_m)[0].min()
+        if gap <= config.join_gap_m:
+            keep |= mine
+    return keep
+
+
 def auto_voxel(points: np.ndarray, camera: CameraIntrinsics) -> float:
     """About two pixels' footprint at the cloud's median depth, at least 2 mm."""
     z = float(np.median(points[:, 2])) if len(points) else 1.0
@@ -129,8 +166,8 @@ def clean_cloud(
     config: CloudConfig = CloudConfig(),
     rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """Indices of an object's raw points to keep: the dominant DBSCAN cluster minus
-    statistical outliers, at most ``max_points`` of them drawn at random. Each point is
+    """Indices of an object's raw points to keep: the dominant DBSCAN cluster (with the pieces
+    beside it, ``joined_clusters``) minus statistical outliers, at most ``max_points`` of them drawn at random. Each point is
     tested against its neighbours in the whole cluster, drawn or not: testing a 4,000-point
     draw against itself (a sparser cloud) cut grasp success in simulation from 92% to 86%."""
     none = np.zeros(0, dtype=np.int64)
@@ -143,8 +180,7 @@ def clean_cloud(
     )
     if (labels < 0).all():
         return none
-    dominant = np.bincount(labels[labels >= 0]).argmax()
-    keep = np.flatnonzero(labels[inverse] == dominant)
+    keep = np.flatnonzero(joined_clusters(centres, labels, config)[inverse])
     if len(keep) <= config.max_points:
         inl = remove_statistical_outliers(
             points[keep], config.outlier_neighbours, config.outlier_std
