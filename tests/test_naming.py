@@ -52,9 +52,14 @@ class ScriptedFits:
         return out
 
 
+# the naming's rules alone: the yaw sweep after it (which reads the fits' poses) is tested with
+# real fits in test_yaw_sweep.py
+NO_SWEEP = NamingConfig(yaw_sweep=1)
+
+
 @pytest.fixture(scope="module")
 def stage() -> ShapeStage:
-    return ShapeStage({c: load_model(c) for c in CATEGORIES})
+    return ShapeStage({c: load_model(c) for c in CATEGORIES}, naming=NO_SWEEP)
 
 
 def object_of_size(height: float, width: float, label: str = "unknown") -> ObjectCloud:
@@ -160,7 +165,8 @@ def test_the_requested_classes_limit_the_candidates(stage, monkeypatch) -> None:
 
 def test_the_unknown_threshold_is_the_configured_one(monkeypatch) -> None:
     strict = ShapeStage(
-        {c: load_model(c) for c in ("mug", "can")}, naming=NamingConfig(unknown_above_mm=1.0)
+        {c: load_model(c) for c in ("mug", "can")},
+        naming=NamingConfig(unknown_above_mm=1.0, yaw_sweep=1),
     )
     script = {("mug", "quick"): 1.5, ("mug", "refine"): 1.5, ("mug", "search"): 1.5}
     (out,), _ = run(strict, monkeypatch, script, [object_of_size(*MUG_SIZED)])

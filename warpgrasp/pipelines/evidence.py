@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..models.grasping.model_free import horizontal_frame
+from ..models.shape.model import ShapeModel
 
 # Categories whose top is closed: an object whose inside is in view is none of them.
 CLOSED_TOP = frozenset({"can", "box", "bottle"})
@@ -96,3 +97,40 @@ def inside_share(
     )
     inward = cos < -0.5  # facing the axis, not a long flat face at right angles to it
     return float(inward.mean())
+
+
+# A category with a handle -> the one it is without it: a mug whose handle is out of view is,
+# as far as the frame shows, a cup (and the annotated real frames accept "cup" for one).
+HANDLED = {"mug": "cup"}
+
+
+def handle_points(model: ShapeModel, margin_m: float = 0.004) -> np.ndarray:
+    """Indices of a handled model's handle among its points (K,): on its mean shape, those that
+    stand out along the direction of the point farthest from the up axis by more than
+    ``margin_m`` past the body's radius on the opposite side. (The bundled mug: 649 of its
+    11,044 points, 46-67 mm out against a body of 42.) Computed on the mean shape, valid for
+    every instance: the model's points correspond across its shapes."""
+    n = model.num_points
+    pts = model.canonical_points + model.pca_mean.reshape(n, 3)
+    up = np.asarray(model.up_axis, float) / np.linalg.norm(model.up_axis)
+    radial = pts - np.outer(pts @ up, up)  # (N, 3) from the up axis through the origin
+    r = np.linalg.norm(radial, axis=1)
+    toward = radial[int(np.argmax(r))] / max(float(r.max()), 1e-9)
+    side = radial @ toward
+    back = side < 0.0
+    if not back.any():
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(side > r[back].max() + margin_m)
+
+
+def handle_seen(
+    completed: np.ndarray, handle: np.ndarray, points: np.ndarray, near_m: float = 0.004
+) -> float:
+    """The share of a fitted shape's handle points (``completed[handle]``, cloud frame) with an
+    observed point (``points`` (P, 3)) within ``near_m``: 0 for a handle the fit put where the
+    camera saw nothing of it."""
+    if len(handle) == 0 or len(points) == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    return float((cKDTree(points).query(completed[handle])[0] <= near_m).mean())

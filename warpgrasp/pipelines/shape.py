@@ -12,13 +12,17 @@ import trimesh
 
 from ..models.shape.inference import FitConfig, Mode, ShapeFit, ShapeFitter, fit_batch
 from ..models.shape.model import ShapeModel
+from ..models.shape.rotations import axis_angle
 from ..results import FitInfo, Mesh, ObjectResult, Pose
 from .clouds import ObjectCloud
 from .evidence import (
     CLOSED_TOP,
+    HANDLED,
     IN_VIEW_HIDDEN,
     OPEN_INSIDE,
     ROUND,
+    handle_points,
+    handle_seen,
     inside_share,
     observed_size,
     plane_frame_extents,
@@ -97,6 +101,22 @@ RETRY_FIT = FitConfig(
 )
 
 
+# the yaw sweep's short refinement from each yaw (ShapeStage.sweep_yaw): enough steps to tell
+# the handle's basin (the right yaw's objective a fifth of the others'), few points
+SWEEP_FIT = FitConfig(
+    mode="upright", coarse_steps=10, fine_steps=10, observed_points=300, fine_model_points=500
+)
+
+
+def _turned(fit: ShapeFit, up: np.ndarray, angle: float) -> ShapeFit:
+    """``fit`` turned by ``angle`` about the up axis through its origin."""
+    if angle == 0.0:
+        return fit
+    pose = fit.pose.copy()
+    pose[:3, :3] = axis_angle(up, angle) @ fit.pose[:3, :3]
+    return replace(fit, pose=pose)
+
+
 @dataclass(frozen=True)
 class NamingConfig:
     quick_fit: FitConfig = QUICK_FIT
@@ -126,6 +146,16 @@ class NamingConfig:
     shape_cues: bool = True
     # the finalists' refinement of their quick fit (None: the stage's full fit config)
     refine_fit: FitConfig | None = REFINE_FIT
+    # an upright fit of a category with no yaw symmetry (a mug: its handle) is refined again
+    # from this many yaws, evenly spaced from its own, and the lowest objective kept (0 or 1:
+    # no sweep). See ShapeStage.sweep_yaw.
+    yaw_sweep: int = 6
+    sweep_fit: FitConfig = SWEEP_FIT  # the short refinement from each yaw of the sweep
+    # a handled category (a mug) whose fitted handle has under this share of its points near
+    # the cloud is named as its handleless twin (a cup) when that fits within the ratio
+    # (None: never). See ShapeStage._handleless_twin.
+    handle_seen_min: float = 0.2
+    handleless_ratio: float | None = 1.5
 
 
 @dataclass
@@ -186,6 +216,7 @@ class ShapeStage:
         naming: NamingConfig = NamingConfig(),
     ):
         self.fitters = {name: ShapeFitter(m, fit_config) for name, m in models.items()}
+        self._handles: dict[str, np.ndarray] = {}  # handle_points per handled category, lazily
         self.fit_config = fit_config
         self.naming = naming
 
@@ -259,6 +290,61 @@ class ShapeStage:
             out.update(zip(mine, fits, strict=True))
         return out
 
+    def sweep_yaw(
+        self,
+        fits: dict[int, tuple[str, ShapeFit]],
+        objects: list[ObjectCloud],
+        up: np.ndarray,
+        refine: FitConfig,
+    ) -> dict[int, ShapeFit]:
+        """The fits of yaw-asymmetric categories (``yaw_symmetry`` 1: a mug, its handle) tried
+        from ``yaw_sweep`` yaws about the up axis through their origin: a short refinement
+        (``sweep_fit``) from each, and where another yaw than the fit's own comes out lowest, a
+        full refinement from there, kept if its objective beats the fit's. ``fits``: object
+        index -> (category, fit); returns the fits that changed.
+
+        Why: the quick search picks the yaw on a few hundred points, of which a mug's handle is
+        a tenth, and a refinement does not leave its basin. On rendered mug-on-tree frames
+        (SYNTHETIC) a handle in full view was fitted 87 degrees off, its objective 22.7e-6 m²
+        against 4.0e-6 refined from the right yaw."""
+        k = self.naming.yaw_sweep
+        jobs = [
+            (i, cat, fit)
+            for i, (cat, fit) in fits.items()
+            if k > 1 and self.fitters[cat].yaw_order == 1
+        ]
+        if not jobs:
+            return {}
+        turns = np.arange(k) * (2 * np.pi / k)  # the first: the fit's own yaw
+        starts = [(i, cat, _turned(fit, up, a)) for i, cat, fit in jobs for a in turns]
+        short = fit_batch(
+            [self.fitters[c] for _, c, _ in starts],
+            [objects[i].points for i, _, _ in starts],
+            up,
+            replace(self.naming.sweep_fit, mode="upright", seed=refine.seed),
+            [f for _, _, f in starts],
+            [objects[i].free_space for i, _, _ in starts],
+        )
+        moved = []  # (object, category, its fit, the short fit from the best other yaw)
+        for n, (i, cat, fit) in enumerate(jobs):
+            mine = short[n * k : (n + 1) * k]
+            best = int(np.argmin([f.loss for f in mine]))
+            if best != 0:
+                moved.append((i, cat, fit, mine[best]))
+        if not moved:
+            return {}
+        again = fit_batch(
+            [self.fitters[c] for _, c, _, _ in moved],
+            [objects[i].points for i, _, _, _ in moved],
+            up,
+            refine,
+            [f for _, _, _, f in moved],
+            [objects[i].free_space for i, _, _, _ in moved],
+        )
+        return {
+            i: new for (i, _, fit, _), new in zip(moved, again, strict=True) if new.loss < fit.loss
+        }
+
     def shape_many(
         self,
         objects: list[ObjectCloud],
@@ -306,7 +392,14 @@ class ShapeStage:
         finalists: list[tuple[int, str]] = list(named)
         for i in shortlisted:
             quick_m = {c: quick_fits[(i, c)].observed_chamfer_m for j, c in shortlist if j == i}
-            finalists += [(i, c) for c in finalists_of(quick_m, self.naming)]
+            picked = finalists_of(quick_m, self.naming)
+            # a handled category's twin is refined beside it, for the handle cue to choose
+            # between them (a cup's single quick start lags a mug's twelve: 3.2 against 1.5 mm
+            # on a rendered cup, 1.6 against 1.5 refined; SYNTHETIC)
+            twin = HANDLED.get(picked[0]) if picked else None
+            if self.naming.handleless_ratio is not None and twin in quick_m and twin not in picked:
+                picked.append(twin)
+            finalists += [(i, c) for c in picked]
         # the full fits refine the quick ones (same model, same cloud) instead of searching again
         full_fits = self._fit_groups(finalists, objects, up, full, quick_fits, refine)
         # an object whose best refined fit still explains its cloud poorly searches again with
@@ -326,12 +419,32 @@ class ShapeStage:
         for key, fit in self._fit_groups(retry, objects, up, again).items():
             if fit.observed_chamfer_m < full_fits[key].observed_chamfer_m:
                 full_fits[key] = fit
+        # each shortlisted object's best refined fit: (mean distance m, category)
+        chosen = {
+            i: min((full_fits[(i, c)].observed_chamfer_m, c) for j, c in finalists if j == i)
+            for i in shortlisted
+        }
+        if mode == "upright" and up is not None:
+            # the fits a name will carry, their yaw swept before the handle cue reads them
+            fitted = {i: (cat, full_fits[(i, cat)]) for i, cat in named}
+            fitted.update(  # not those too far off for a turn to rescue (retry_below_mm)
+                {
+                    i: (c, full_fits[(i, c)])
+                    for i, (m, c) in chosen.items()
+                    if m * 1000.0 <= self.naming.retry_below_mm
+                }
+            )
+            full_fits.update(
+                {
+                    (i, fitted[i][0]): fit
+                    for i, fit in self.sweep_yaw(fitted, objects, up, refine).items()
+                }
+            )
         for i, cat in named:
             result[i] = ShapedObject(objects[i], objects[i].label, full_fits[(i, cat)])
         for i in shortlisted:
-            best_m, best = min(
-                (full_fits[(i, c)].observed_chamfer_m, c) for j, c in finalists if j == i
-            )
+            best = self._handleless_twin(i, chosen[i][1], objects[i], full_fits)
+            best_m = full_fits[(i, best)].observed_chamfer_m
             # named by fitting: the score says how well the model explains the observed points
             # (1 for a perfect fit, 0.37 at 3 mm mean distance)
             scored = replace(objects[i], score=float(np.exp(-best_m * 1000.0 / 3.0)))
@@ -340,6 +453,39 @@ class ShapeStage:
             else:
                 result[i] = ShapedObject(scored, best, full_fits[(i, best)])
         return [result[i] for i in range(len(objects))]
+
+    def _handleless_twin(
+        self, i: int, best: str, obj: ObjectCloud, fits: dict[tuple[int, str], ShapeFit]
+    ) -> str:
+        """``best``, or its handleless twin (evidence.HANDLED: a mug's is the cup) when the
+        best fit's handle is not in the cloud (``handle_seen`` under ``handle_seen_min``) but
+        behind the body, and the twin's refined fit is within ``handleless_ratio`` of it.
+
+        Why: a mug model explains a cup's cloud as well as a cup model does, its handle put
+        where the camera did not look. With whole clouds (clouds.joined_clusters) rendered cups
+        seen whole were named mugs (SYNTHETIC, grasp benchmark seeds 0-5: cups named right 28
+        of 41 against 33 before); on the fits of those seeds the fitted handle's share near the
+        cloud was 0.00-0.08 for the hidden ones and 0.43-0.93 where it was in view."""
+        twin = HANDLED.get(best)
+        ratio = self.naming.handleless_ratio
+        if twin is None or ratio is None or (i, twin) not in fits:
+            return best
+        handle = self._handles.get(best)
+        if handle is None:
+            handle = self._handles[best] = handle_points(self.fitters[best].model)
+        seen = handle_seen(fits[(i, best)].completed, handle, obj.points)
+        if seen >= self.naming.handle_seen_min:
+            return best
+        # a handle fitted on the camera's side of the body, where it would be in view, is a
+        # poor fit, not a hidden handle: only one behind the body is (the camera at the cloud
+        # frame's origin). On a real frame (tabletop_02) a mug's fit had its handle there,
+        # unseen, and the cup fitted within 6%.
+        fit = fits[(i, best)]
+        towards = fit.completed[handle].mean(axis=0) - fit.pose[:3, 3]
+        if towards @ fit.pose[:3, 3] < 0.0:
+            return best
+        near = fits[(i, twin)].observed_chamfer_m <= ratio * fits[(i, best)].observed_chamfer_m
+        return twin if near else best
 
     def _unknown(self, obj: ObjectCloud, label: str, up: np.ndarray | None) -> ShapedObject:
         if up is None:
