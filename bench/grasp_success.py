@@ -77,6 +77,37 @@ def heading_deg(mesh: trimesh.Trimesh, category: str) -> float:
     return float(np.degrees(np.arctan2(vecs[1, -1], vecs[0, -1])))
 
 
+HANDLE_IN_VIEW = 0.25  # share of a mug's handle surface near the observed cloud: "in view"
+
+
+def handle_seen(mesh: trimesh.Trimesh, cloud: np.ndarray, near_m: float = 0.004) -> float:
+    """How much of a mug's handle the camera saw: the share of its surface (the mesh's surface
+    on the handle's side standing out of the body by 3 mm, slice by 1 cm slice of height) with
+    an observed point (``cloud`` (P, 3), world frame) within ``near_m``. The issue asks for the
+    yaw where the handle is in view; from behind the body no fit can tell where it points."""
+    from scipy.spatial import cKDTree
+
+    pts = trimesh.sample.sample_surface(mesh, 20_000, seed=0)[0]
+    heading = np.radians(heading_deg(mesh, "mug"))
+    toward = np.array([np.cos(heading), np.sin(heading)])
+    xy = pts[:, :2]
+    far = np.linalg.norm(xy - xy.mean(axis=0), axis=1)
+    off = xy - xy[far < np.percentile(far, 90)].mean(axis=0)  # from the body's axis
+    r = np.linalg.norm(off, axis=1)
+    cos = off @ toward / np.maximum(r, 1e-9)
+    slab = np.floor((pts[:, 2] - pts[:, 2].min()) / 0.01).astype(int)
+    handle = np.zeros(len(pts), bool)
+    for k in np.unique(slab):
+        here = slab == k
+        back = here & (cos < 0.0)  # the body's wall opposite the handle: its radius there
+        if back.sum() < 10:
+            continue
+        handle |= here & (cos > 0.5) & (r > np.percentile(r[back], 95) + 0.003)
+    if handle.sum() < 20 or len(cloud) == 0:
+        return 0.0
+    return float((cKDTree(cloud).query(pts[handle])[0] <= near_m).mean())
+
+
 def yaw_error_deg(fitted: trimesh.Trimesh, true: trimesh.Trimesh, category: str) -> float:
     """The angle between the two meshes' :func:`heading_deg`, modulo the category's period."""
     d = heading_deg(fitted, category) - heading_deg(true, category)
@@ -244,6 +275,13 @@ def run(n_scenes: int, seed: int, only: set[int] | None = None, meshes: str = "p
             )
             if category in YAW_PERIOD and obj.label == category:
                 row["yaw_err_deg"] = yaw_error_deg(mesh_w, so.mesh, category)
+            if category == "mug":
+                world = cloud.points @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+                row["handle_seen"] = handle_seen(so.mesh, world)
+                if row["handle_seen"] < HANDLE_IN_VIEW and "cup" not in row["accepted"]:
+                    # what the frame shows is a cup: the annotated real frames accept "cup"
+                    # for a mug whose handle is hidden, and so does this count
+                    row["accepted"] = [*row["accepted"], "cup"]
 
             def execute(
                 method: str, pose_c: np.ndarray, width: float, k=k, row=row, sim=sim, T=cam_to_world
@@ -327,6 +365,22 @@ def summarise(data: dict) -> tuple[list[list[object]], dict[str, dict[str, float
     return rows, rates
 
 
+def mug_yaw_line(trials: list[dict]) -> str:
+    """The mugs' yaw error split by whether their handle was in view (``handle_seen``)."""
+    mugs = [t for t in trials if "yaw_err_deg" in t and "handle_seen" in t]
+    seen = [t["yaw_err_deg"] for t in mugs if t["handle_seen"] >= HANDLE_IN_VIEW]
+    hidden = [t["yaw_err_deg"] for t in mugs if t["handle_seen"] < HANDLE_IN_VIEW]
+
+    def med(v: list[float]) -> str:
+        return f"median {np.median(v):.0f}° (max {max(v):.0f}°)" if v else "none"
+
+    return (
+        f"Mugs named right, yaw error with the handle in view (at least {HANDLE_IN_VIEW:.0%} of "
+        f"its surface within 4 mm of the observed cloud): {med(seen)} over {len(seen)}; with it "
+        f"hidden: {med(hidden)} over {len(hidden)}."
+    )
+
+
 def plot(rates: dict[str, dict[str, float]], path: Path) -> None:
     import matplotlib
 
@@ -373,6 +427,8 @@ def main() -> None:
               "naive top-1", "Chamfer mm", "centre err mm", "yaw err deg", "named right"]  # fmt: skip
     text = table(header, rows)
     print(text)
+    yaw_line = mug_yaw_line(data["trials"])
+    print(yaw_line)
     if args.json:
         Path(args.json).write_text(json.dumps(data, indent=1))
     if args.no_report or args.only:
@@ -394,10 +450,13 @@ scans, each in its resting pose: boxes and a shampoo bottle lying flat), drawn e
 places and yaws, rendered and simulated exactly as in the procedural section above. None of these
 meshes was used to learn a model or tune the pipeline: the whole set is held out. Their
 categories are the names in the table (the meat tin counts as a can, the pitcher is outside every
-category). Rates over the objects a 2F-85 can hold, with 95% Wilson intervals; "warped" is the
-pipeline's top-ranked grasp ({geo} of {len(sources)} top-1 grasps from the model-free sampler).
+category; a mug with its handle out of view counts as named right as a cup too). Rates over
+the objects a 2F-85 can hold, with 95% Wilson intervals; "warped" is the pipeline's top-ranked
+grasp ({geo} of {len(sources)} top-1 grasps from the model-free sampler).
 
 {text}
+
+{yaw_line}
 
 Time per frame: median {np.median(fs):.1f} s, max {fs.max():.1f} s. Whole run:
 {time.perf_counter() - t0:.0f} s.
@@ -427,9 +486,13 @@ closes top-down at the observed centroid across the narrow axis. Rates are over 
 generators also make cans and boxes wider than the 85 mm stroke, which no grasp can lift; they
 stay in the scenes as obstacles and are counted in the "graspable objects" column. Chamfer (fitted mesh vs true
 mesh), centre error (their box centres) and yaw error (mugs and boxes, modulo symmetry, when named
-right) are means / medians over the objects found.
+right) are means / medians over the objects found. A mug whose handle is out of view (under
+{HANDLE_IN_VIEW:.0%} of its surface near the observed cloud) is named right as a mug or a cup, as
+on the annotated real frames.
 
 {text}
+
+{yaw_line}
 
 Time per frame (perception, naming, fitting, grasps): median {np.median(fs):.1f} s, max
 {fs.max():.1f} s. Whole run: {time.perf_counter() - t0:.0f} s.

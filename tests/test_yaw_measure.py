@@ -48,3 +48,27 @@ def test_a_scanned_mug_is_measured_by_its_handle_not_its_scan_frame(shared_data:
     mug = procedural.generate("mug", 0)
     facing = turned(mug, heading_deg(scan, "mug"))
     assert yaw_error_deg(facing, scan, "mug") < 10.0
+
+
+def test_a_handle_seen_from_its_side_is_in_view_and_one_behind_the_body_is_not() -> None:
+    from bench.grasp_success import HANDLE_IN_VIEW, handle_seen
+
+    mug = turned(procedural.generate("mug", 5), 60.0)  # its handle points 60 degrees from x
+    rng = np.random.default_rng(0)
+    toward = np.array([np.cos(np.radians(60.0)), np.sin(np.radians(60.0)), 0.0])
+    side = np.cross([0.0, 0.0, 1.0], toward)
+    down = np.array([0.0, 0.0, -0.6])
+    looks = {
+        "at the handle": down - toward,  # the camera on the handle's side
+        "from the side": down + side,
+        "from behind": down + toward,  # the body hides the handle
+    }
+    share = {
+        k: handle_seen(mug, procedural.partial_view(mug, 3000, rng, v)) for k, v in looks.items()
+    }
+    # measured: 0.56, 0.59 and 0.00 (3,000 points of a view: a share, not all, of the surface)
+    assert share["at the handle"] > 0.35 and share["from the side"] > 0.35
+    assert share["from behind"] < 0.05
+    assert (
+        min(share["at the handle"], share["from the side"]) >= HANDLE_IN_VIEW > share["from behind"]
+    )
