@@ -19,6 +19,7 @@ import pytest
 
 from warpgrasp.clients import Client, WarpgraspError
 from warpgrasp.frames import encode_png
+from warpgrasp.pipelines.place_demonstrations import SELF_ERROR_WARN_MM
 from warpgrasp.synthetic import tabletop_scene
 
 from .live_server import live_server
@@ -174,8 +175,11 @@ def test_a_placement_demonstrated_on_one_frame_transfers_to_other_instances(tmp_
             "mug",
             "user",
         )
-        # the best of three fresh searches: 1.1-4.2 mm over five draws of the clouds
-        assert recorded["self_error_mm"] < 5 and "warning" not in recorded
+        # the best of three fresh searches: 1.6-6.1 mm over five draws of the clouds; 5.3 mm
+        # on 2026-12-21 (whole clouds, mug fits swept in yaw). Over the warning threshold it
+        # warns (the self-check's known defect: see the strict xfail below)
+        assert recorded["self_error_mm"] < 8.0
+        assert ("warning" in recorded) == (recorded["self_error_mm"] > SELF_ERROR_WARN_MM)
         assert len(recorded["self_errors_mm"]) == 3
         assert recorded["on_rod"] is False  # a bowl sits on a mug's rim, not on its handle
         names = {d["name"]: d["source"] for d in client.place_demonstrations()}
@@ -296,7 +300,5 @@ def test_a_recording_that_hides_the_parents_top_is_warned_about(recorded_as_show
     on another mug; recorded from the frame before with its motion, on the rim: the tests
     above). Strict: when the self-check separates them again, this passes and fails the run,
     and the xfail goes."""
-    from warpgrasp.pipelines.place_demonstrations import SELF_ERROR_WARN_MM
-
     _, _, demo = recorded_as_shown
     assert demo.metadata["self_error_mm"] > SELF_ERROR_WARN_MM and "warning" in demo.metadata

@@ -34,7 +34,8 @@ if TYPE_CHECKING:
 # motion, 5.4-6.9 mm for one recorded from a frame of it resting there (the bowl hides the
 # mug's top, and the mug is fitted badly); see record_place_demonstration. Since masks give
 # the table at their rims back (segmentation/rims.py) the two overlap: 1.6-6.1 mm over five
-# draws of the clouds against 3.4-4.3 over three. A known defect, kept as a strict xfail
+# draws of the clouds against 3.4-4.3 over three (the good one 5.3 mm on 2026-12-21, with
+# whole clouds and mug fits swept in yaw). A known defect, kept as a strict xfail
 # (tests/test_place_e2e.py): this check warns on some good recordings and misses that one.
 SELF_ERROR_WARN_MM = 5.0
 SELF_CHECK_SEEDS = (1, 2, 3)  # the independent searches a recording is checked by
