@@ -1,8 +1,10 @@
-"""What an object's observed cloud says about its category before any fit: its size on the
-table, and whether its top is open (a cup's, mug's or bowl's inside in view).
+"""What an object's observed cloud says about its category: before any fit, its size on the
+table and whether its top is open (a cup's, mug's or bowl's inside in view); after them,
+whether a fitted mug's handle lies on what was seen.
 
 The fit residual alone cannot tell a cup from a can when the handle or the inside is a small
-part of the view; these cues rule categories out before the fits compete (shape.py).
+part of the view; the first cues rule categories out before the fits compete, the handle cue
+decides between a mug and a cup after them (shape.py).
 """
 
 from __future__ import annotations
