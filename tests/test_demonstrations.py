@@ -90,7 +90,10 @@ def test_demonstration_over_http_changes_predict(tmp_path: Path, two_mugs) -> No
             },
         )
         assert dup.status_code == 409
-        after = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        # asked for mugs: the demonstrated mug's handle is hidden in this view, and by default
+        # such a mug is named cup (as the annotated real frames accept; shape.py's handle cue)
+        mugs_only = {**data, "options": json.dumps({"classes": ["mug"]})}
+        after = httpx.post(f"{url}/predict", files=files, data=mugs_only, timeout=120).json()
         mugs = [o for o in after["objects"] if o["label"] == "mug"]
         assert len(mugs) == 2
         with_demo = [o for o in mugs if any(g["source"] == "my_rim" for g in o["grasps"])]
@@ -197,7 +200,10 @@ def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli
     scene, _, box = two_mugs
     with live_server({"WARPGRASP_DEMONSTRATIONS_DIR": str(tmp_path / "demos")}) as url:
         files, data = frame_form(scene)
-        before = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        # asked for mugs: the first mug's handle is hidden in this view, and by default such a
+        # mug is named cup, whose grasps a mug demonstration does not reach
+        mugs_only = {**data, "options": json.dumps({"classes": ["mug"]})}
+        before = httpx.post(f"{url}/predict", files=files, data=mugs_only, timeout=120).json()
         x0, _, x1, _ = box
         mine = max(  # the predicted object over the first mug
             before["objects"],
@@ -206,12 +212,12 @@ def test_a_grasp_pose_from_predict_teaches_a_demonstration_over_http_and_the_cli
         grasp_pose = mine["grasps"][0]["pose"]  # {"matrix", "position", "quaternion_xyzw"}
         r = post_mug_demonstration(url, files, data, grasp_pose, "from_predict", box)
         assert r.status_code == 201, r.text
-        after = httpx.post(f"{url}/predict", files=files, data=data, timeout=120).json()
+        after = httpx.post(f"{url}/predict", files=files, data=mugs_only, timeout=120).json()
         same = [o for o in after["objects"] if o["box_xyxy"] == mine["box_xyxy"]]
         assert same and same[0]["grasps"][0]["source"] == "from_predict"
         # the SDK takes the result's Pose model itself, and lists and deletes by name
         with Client(url, timeout=120) as client:
-            res = client.predict(scene.frame, include_mesh=False)
+            res = client.predict(scene.frame, include_mesh=False, classes=["mug"])
             obj = next(o for o in res.objects if o.box_xyxy == mine["box_xyxy"])
             added = client.add_demonstration(
                 scene.frame,
