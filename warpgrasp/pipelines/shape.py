@@ -216,7 +216,8 @@ class ShapeStage:
         naming: NamingConfig = NamingConfig(),
     ):
         self.fitters = {name: ShapeFitter(m, fit_config) for name, m in models.items()}
-        self._handles: dict[str, np.ndarray] = {}  # handle_points per handled category, lazily
+        # each handled category's handle among its model points (the handle cue's)
+        self._handles = {c: handle_points(f.model) for c, f in self.fitters.items() if c in HANDLED}
         self.fit_config = fit_config
         self.naming = naming
 
@@ -470,9 +471,7 @@ class ShapeStage:
         ratio = self.naming.handleless_ratio
         if twin is None or ratio is None or (i, twin) not in fits:
             return best
-        handle = self._handles.get(best)
-        if handle is None:
-            handle = self._handles[best] = handle_points(self.fitters[best].model)
+        handle = self._handles[best]
         seen = handle_seen(fits[(i, best)].completed, handle, obj.points)
         if seen >= self.naming.handle_seen_min:
             return best
