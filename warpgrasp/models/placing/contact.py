@@ -57,11 +57,16 @@ def _depths(points: np.ndarray, surface: Surface, tree: cKDTree) -> tuple[np.nda
     the samples' spacing (a 1.5 mm tray floor) the far side's samples are about as near as the
     near side's. The depth is the nearest of those planes. Conservative where faces meet in a
     concave edge (a handle on a body): an overlap there may be missed. Points farther than
-    NEAR_SURFACE_M from the surface count as outside."""
+    NEAR_SURFACE_M from the surface count as outside (distance inf, normal zero)."""
     signed = np.full(len(points), np.inf)
     out_normals = np.zeros_like(points)
     lo, hi = surface.points.min(0) - NEAR_SURFACE_M, surface.points.max(0) + NEAR_SURFACE_M
     near = np.flatnonzero(((points >= lo) & (points <= hi)).all(axis=1))  # the rest is outside
+    # ... and of those, only the points within NEAR_SURFACE_M of the surface are judged: one
+    # bounded nearest-point query finds them (a placement's contact is a few percent of the
+    # points; K neighbours of every point in the box were most of the refinement's time)
+    first = tree.query(points[near], distance_upper_bound=NEAR_SURFACE_M)[0]
+    near = near[np.isfinite(first)]
     if len(near) == 0:
         return signed, out_normals
     dist, idx = tree.query(points[near], k=NEIGHBOURS)  # (M, K)

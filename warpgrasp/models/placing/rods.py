@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 POST_BAND = (0.3, 0.6)  # of the height: where the post alone is seen (above the base, below rods)
 ROD_CLEARANCE_M = 0.006  # points this far outside the post's radius may belong to a rod
@@ -249,19 +250,23 @@ def threading_offset(
     steps = np.arange(-reach_m, reach_m + step_m / 2, step_m)
     grid = np.stack(np.meshgrid(steps, steps), -1).reshape(-1, 2)  # (G, 2) axis positions
     grid = grid[np.linalg.norm(grid, axis=1) <= reach_m + 1e-9]
-    ring_rel = across(ring)[None, :, :] - grid[:, None, :]  # (G, R, 2)
-    ring_dist = np.linalg.norm(ring_rel, axis=2)
+    # the room at each position: its distance to the nearest child point across the rod, by a
+    # tree (every position against every point was most of a mug's placement: 0.3 s); the
+    # ring is then judged only where there is room
+    room = cKDTree(across(near)).query(grid)[0]  # (G,)
+    roomy = np.flatnonzero(room >= rod.radius_m + CLEARANCE_M)
+    ring_rel = across(ring)[None, :, :] - grid[roomy, None, :]  # (G', R, 2)
+    within = np.square(ring_rel).sum(axis=2) < HOLE_NEAR_M**2
+    g, r = np.nonzero(within)
+    rel = ring_rel[g, r]
     sector = (
-        np.floor(
-            (np.arctan2(ring_rel[..., 1], ring_rel[..., 0]) + np.pi) / (2 * np.pi) * SECTORS
-        ).astype(int)
+        np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * SECTORS).astype(int)
         % SECTORS
     )
-    ringed = np.ones(len(grid), bool)
-    for k in range(SECTORS):
-        ringed &= ((sector == k) & (ring_dist < HOLE_NEAR_M)).any(axis=1)
-    room = np.linalg.norm(across(near)[None, :, :] - grid[:, None, :], axis=2).min(axis=1)  # (G,)
-    ok = ringed & (room >= rod.radius_m + CLEARANCE_M)
+    seen = np.zeros((len(roomy), SECTORS), bool)
+    seen[g, sector] = True
+    ok = np.zeros(len(grid), bool)
+    ok[roomy] = seen.all(axis=1)  # a child point within reach in every direction: ringed
     if not ok.any():
         return np.zeros(3)
     # the most room, not the least shift: the fitted handle is a few millimetres off the real
