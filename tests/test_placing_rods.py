@@ -84,6 +84,32 @@ def test_the_branches_of_a_tree_are_found_with_their_directions(view):
         assert 0.0035 < rod.radius_m < 0.009
 
 
+def test_a_branch_seen_from_one_side_has_its_axis_behind_the_points_seen():
+    """A camera sees a branch's near half, whose points' line runs in front of the axis; told
+    where the camera was, find_rods puts the axis behind them (measured at mid-length, on a
+    4.5 mm branch with 1 mm noise: 2.8-3.0 mm off the true axis without, 0.9-1.3 with)."""
+    camera = np.array([0.6, 0.2, 0.6])
+    cloud = _cloud(_tree(BRANCHES), 20000, camera)
+
+    def off_axis_mm(rods: list[Rod]) -> list[float]:
+        out = []
+        for height, azimuth, rise in BRANCHES:
+            true = Rod(np.array([0.0, 0.0, height]), _direction(azimuth, rise), 0.1)
+            rod = min(rods, key=lambda r: _angle_deg(r.direction, true.direction))
+            middle = rod.root + 0.05 * rod.direction
+            out.append(1000 * float(true.distance(middle[None])[0]))
+        return out
+
+    seen, behind = find_rods(cloud, UP), find_rods(cloud, UP, camera)
+    assert len(behind) == len(BRANCHES)
+    assert min(off_axis_mm(seen)) > 2.0
+    assert max(off_axis_mm(behind)) < 2.0
+    # the same rods otherwise: directions and the spread measured from the points
+    by_height = [sorted(rods, key=lambda r: r.root[2]) for rods in (seen, behind)]
+    for a, b in zip(*by_height, strict=True):
+        assert _angle_deg(a.direction, b.direction) < 1e-6 and a.radius_m == b.radius_m
+
+
 def test_two_branches_leaving_the_post_at_one_height_are_two_rods():
     branches = [(0.22, 0.0, 20.0), (0.22, 45.0, 20.0)]
     rods = find_rods(_cloud(_tree(branches), 20000), UP)
@@ -251,3 +277,40 @@ def test_a_mug_is_hung_along_the_branch_seen_whatever_its_rise(rise_deg):
     hole = placed.pose[:3, :3] @ _hole(load_model("mug").instance_points()) + placed.pose[:3, 3]
     assert branch.distance(hole[None])[0] < 0.010
     assert 0.01 < branch.along(hole[None])[0] < 0.1
+
+
+@pytest.mark.slow
+def test_what_is_attached_to_the_tree_joins_its_cloud_and_a_neighbour_does_not():
+    """attached_parts (the placement's rod cloud): a tree whose mask lost the outer half of
+    its branch (as the segmenter loses thin parts) gets it back through the 3-D surface it is
+    attached by; the mug standing beside the tree, the table and the background stay out."""
+    from warpgrasp import synthetic
+    from warpgrasp.models.shape.procedural import generate
+    from warpgrasp.pipelines.placement import attached_parts
+    from warpgrasp.pipelines.segmentation.surface import organised_points
+
+    rng = np.random.default_rng(3)
+    tree = synthetic.SceneObject("mug_tree", _tree([(0.2, 90.0, 25.0)]), np.eye(4))
+    mug_mesh = generate("mug", 11)
+    # against the tree's post (its base sunk into the tree's): joined to the tree in 3-D, but
+    # an object of its own
+    mug_mesh.apply_translation([0.01 - mug_mesh.bounds[0, 0], 0.0, -mug_mesh.bounds[0, 2]])
+    mug = synthetic.SceneObject("mug", mug_mesh, np.eye(4))
+    camera = synthetic.orbit_camera(np.array([0.05, 0.0]), 0.9, 50.0, 0.0)
+    scene = synthetic.render([tree, mug], synthetic.D435_640, camera, rng, method="raycast")
+    frame = scene.frame
+    pts = organised_points(frame.depth_m, frame.camera)
+    world = np.nan_to_num(pts) @ camera[:3, :3].T + camera[:3, 3]
+    whole = scene.masks == 0
+    # the branch's outer half (more than 5 cm from the post's axis) cut from the tree's mask
+    outer = whole & (np.linalg.norm(world[..., :2], axis=-1) > 0.05) & (world[..., 2] > 0.1)
+    assert outer.sum() > 50
+    valid = np.isfinite(pts[..., 2])
+    # the table z = 0 in the camera's frame: height = up · x + offset
+    up, offset = camera[2, :3], float(camera[2, 3])
+    grown = attached_parts(frame, whole & ~outer, [scene.masks == 1], up, offset)
+    assert (grown & outer & valid).sum() >= 0.9 * (outer & valid).sum()
+    assert not (grown & (scene.masks == 1)).any()  # the mug: another object on the table
+    # nothing of the table or the background: at most the few edge pixels the tree's own
+    # mask leaves out (its silhouette fattened by the sensor)
+    assert (grown & (scene.masks < 0)).sum() < 0.05 * whole.sum()

@@ -70,7 +70,7 @@ def _demonstrated_rod(
         return None
     dist, _ = cKDTree(child_placed).query(parent.fit.completed, distance_upper_bound=CONTACT_M)
     contact = parent.fit.completed[np.isfinite(dist)]
-    rods = find_rods(rod_cloud(pipeline, frame, parent), up)
+    rods = find_rods(rod_cloud(pipeline, frame, parent), up, np.zeros(3))  # camera frame
     return rod_touched(rods, contact, max(5, int(np.ceil(ROD_SHARE * len(contact)))))
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -128,6 +129,7 @@ class FittedPair:
     offset: float | None
     perception_s: float
     shape_s: float
+    objects: list[ShapedObject]  # every object of the frame, shaped (the pair among them)
 
 
 def fit_pair(
@@ -168,19 +170,94 @@ def fit_pair(
             shaped[i] = shapes.shape_many(
                 [replace(seen.objects[i], label=cat)], up, offset, seed=seed
             )[0]
-    return FittedPair(shaped[ci], shaped[pi], ci, pi, up, offset, t1 - t0, time.perf_counter() - t1)
+    return FittedPair(
+        shaped[ci], shaped[pi], ci, pi, up, offset, t1 - t0, time.perf_counter() - t1, shaped
+    )
 
 
-def rod_cloud(pipeline: Pipeline, frame: RGBDFrame, parent: ShapedObject) -> np.ndarray:
+def rod_cloud(
+    pipeline: Pipeline,
+    frame: RGBDFrame,
+    parent: ShapedObject,
+    others: Sequence[np.ndarray] = (),
+    up: np.ndarray | None = None,
+    offset: float | None = None,
+) -> np.ndarray:
     """The parent's cloud for finding the rod a demonstration hangs the child on: its whole
-    mask (less the flying pixels), not eroded and not thinned. A rendered tree's 8-10 mm
-    branches are 6-8 pixels wide at 0.9 m, and the object cloud's two-pixel erosion left
-    little of them: on 12 rendered trees (bench/placement.py's frames, SYNTHETIC) 10 of their
-    28 branches were found in the object cloud, 16 with a one-pixel erosion, 20 with none
-    (none spurious in any)."""
+    mask (less the flying pixels), not eroded and not thinned, grown by what is attached to it
+    in 3-D (``attached_parts``; ``others``: the masks of objects it must not take in). A
+    rendered tree's 8-10 mm branches are 6-8 pixels wide at 0.9 m, and the object cloud's
+    two-pixel erosion left little of them: on 12 rendered trees (bench/placement.py's frames,
+    SYNTHETIC) 10 of their 28 branches were found in the object cloud, 16 with a one-pixel
+    erosion, 20 with none (none spurious in any). With the attached parts, the 30 rendered
+    procedural mug-on-tree frames placed 18 mugs where they had placed 16 (19 ms a frame)."""
+    mask = parent.cloud.mask
+    if up is not None and offset is not None:
+        mask = attached_parts(frame, mask, others, up, offset)
     config = replace(pipeline.perception.cloud_config, erode_px=0, max_points=20000)
-    cloud = mask_to_cloud(frame, parent.cloud.mask, config)
+    cloud = mask_to_cloud(frame, mask, config)
     return parent.cloud.points if cloud is None else cloud.points
+
+
+def _stands(obj: ShapedObject, up: np.ndarray | None, offset: float | None) -> bool:
+    """Does the object stand on the table (its lowest points within STANDS_M of it)? What
+    does not is a piece of something (a branch the segmenter cut off) or rests on another."""
+    if up is None or offset is None:
+        return True
+    return float(np.percentile(obj.cloud.points @ up + offset, 2)) < STANDS_M
+
+
+STANDS_M = 0.02
+ATTACHED_GAP_M = 0.01  # neighbouring pixels this close in 3-D are one surface
+ATTACHED_ABOVE_M = 0.01  # ... when both stand this high above the table (not the table itself)
+ATTACHED_REACH_PX = 120  # grown at most this far past the mask's box (640x480)
+
+
+def attached_parts(
+    frame: RGBDFrame, mask: np.ndarray, others: Sequence[np.ndarray], up: np.ndarray, offset: float
+) -> np.ndarray:
+    """``mask`` (H, W) with the surfaces attached to it in 3-D added: the pixels, above the
+    table and in no mask of ``others``, joined to it through neighbouring pixels at most
+    ATTACHED_GAP_M apart. Why: a thin part the segmenter left out (the outer half of a tree's
+    branch: its eroded seeds vanish and region growth stops short) or cut off as a separate
+    object. On the rendered mug-on-tree frames (SYNTHETIC) 3 of 5 trees whose mug was turned
+    right but fell had the branch's outer part outside the tree's mask: unclaimed, or a third
+    object."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from .segmentation.surface import organised_points
+
+    h, w = mask.shape
+    reach = round(ATTACHED_REACH_PX * w / 640)
+    rows, cols = np.nonzero(mask)
+    y0, y1 = max(0, rows.min() - reach), min(h, rows.max() + reach + 1)
+    x0, x1 = max(0, cols.min() - reach), min(w, cols.max() + reach + 1)
+    pts = organised_points(frame.depth_m[y0:y1, x0:x1], frame.camera, (y0, x0))  # (h', w', 3)
+    with np.errstate(invalid="ignore"):
+        free = (pts @ up + offset > ATTACHED_ABOVE_M) & np.isfinite(pts[..., 2])
+    for other in others:
+        free &= ~other[y0:y1, x0:x1]
+    own = mask[y0:y1, x0:x1]
+    free |= own & np.isfinite(pts[..., 2])
+    index = np.arange(free.size).reshape(free.shape)
+    pairs = []
+    for a, b in (
+        ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),  # right neighbours
+        ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),  # lower neighbours
+    ):
+        near = np.linalg.norm(pts[a] - pts[b], axis=-1) <= ATTACHED_GAP_M
+        near &= free[a] & free[b]
+        pairs.append((index[a][near], index[b][near]))
+    i = np.concatenate([p[0] for p in pairs])
+    j = np.concatenate([p[1] for p in pairs])
+    graph = coo_matrix((np.ones(len(i), np.int8), (i, j)), shape=(free.size, free.size))
+    _, comp = connected_components(graph, directed=False)
+    comp = comp.reshape(free.shape)
+    joined = np.isin(comp, np.unique(comp[own & free])) & free
+    out = mask.copy()
+    out[y0:y1, x0:x1] |= joined
+    return out
 
 
 def place(
@@ -199,10 +276,19 @@ def place(
     )  # fmt: skip
     assert child.fit is not None and parent.fit is not None
     timings = {"perception_ms": pair.perception_s * 1000, "shape_ms": pair.shape_s * 1000}
-    parent_seen = parent.cloud.points if demo.rod is None else rod_cloud(pipeline, frame, parent)
+    if demo.rod is None:
+        parent_seen = parent.cloud.points
+    else:  # what the parent must not take in: the objects standing on the table beside it
+        others = [
+            o.cloud.mask
+            for k, o in enumerate(pair.objects)
+            if k == ci or (k != pi and _stands(o, up, offset))
+        ]
+        parent_seen = rod_cloud(pipeline, frame, parent, others, up, offset)
     placement = predict_placement(
         demo, child.fit, parent.fit, refine=request.refine,
         child_observed=child.cloud.points, parent_observed=parent_seen,
+        viewpoint=np.zeros(3),  # the clouds are in the camera's frame
     )  # fmt: skip
     timings["placement_ms"] = (placement.seconds + placement.refine_seconds) * 1000
     t2 = time.perf_counter()

@@ -65,7 +65,10 @@ class RodAnchor:
 
 
 def _on_seen_rod(
-    demo: PlaceDemonstration, parent: ShapeFit, observed: np.ndarray | None
+    demo: PlaceDemonstration,
+    parent: ShapeFit,
+    observed: np.ndarray | None,
+    viewpoint: np.ndarray | None = None,
 ) -> RodAnchor | None:
     """Where the demonstration hangs the child on a rod (a tree's branch): its pairs on the rod
     carried to the rod seen in ``observed`` (the one pointing nearest where the fit puts the
@@ -75,7 +78,8 @@ def _on_seen_rod(
     if demo_rod is None or observed is None or len(observed) == 0 or parent.mode != "upright":
         return None
     up = parent.pose[:3, 2] / np.linalg.norm(parent.pose[:3, 2])
-    seen = nearest_in_azimuth(find_rods(observed, up), parent.pose[:3, :3] @ demo_rod.direction, up)
+    rods = find_rods(observed, up, viewpoint)
+    seen = nearest_in_azimuth(rods, parent.pose[:3, :3] @ demo_rod.direction, up)
     keep = demo_rod.distance(demo.parent_points) < ON_ROD_M  # (P,)
     if seen is None or keep.sum() < 3:
         return None
@@ -99,12 +103,14 @@ def predict_placement(
     refine: bool = True,
     child_observed: np.ndarray | None = None,
     parent_observed: np.ndarray | None = None,
+    viewpoint: np.ndarray | None = None,
 ) -> Placement:
     """Where ``child`` goes on ``parent`` (both fitted in one frame) by ``demo``; with the
     observed clouds (M, 3), each contact region is first aligned to what was seen of it (or,
-    for a demonstration on a rod, carried to the rod seen in ``parent_observed``)."""
+    for a demonstration on a rod, carried to the rod seen in ``parent_observed``; ``viewpoint``
+    (3,): the camera's position in their frame, for clouds seen from one side)."""
     t0 = time.perf_counter()
-    anchor = _on_seen_rod(demo, parent, parent_observed)
+    anchor = _on_seen_rod(demo, parent, parent_observed, viewpoint)
     attitude = None
     if anchor is not None:
         demo, parent_points = anchor.demo, anchor.parent_points

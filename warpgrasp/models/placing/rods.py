@@ -97,9 +97,11 @@ def post_axis(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float, fl
     return centre, radius, float(bottom), height
 
 
-def find_rods(points: np.ndarray, up: np.ndarray) -> list[Rod]:
+def find_rods(points: np.ndarray, up: np.ndarray, viewpoint: np.ndarray | None = None) -> list[Rod]:
     """The rods of an upright object's cloud (N, 3), ``up`` its vertical: clusters of the
-    points off the post above ROD_LOWEST of the height, each a line by PCA."""
+    points off the post above ROD_LOWEST of the height, each a line by PCA. ``viewpoint``
+    (3,): where the camera that saw the cloud was, for a cloud seen from one side (see
+    ``axis_behind``); None for a cloud of the whole surface."""
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
     points = np.asarray(points, np.float64)
     if len(points) < MIN_ROD_POINTS:
@@ -107,11 +109,21 @@ def find_rods(points: np.ndarray, up: np.ndarray) -> list[Rod]:
     centre, radius, bottom, height = post_axis(points, up)
     off = np.linalg.norm(_level(points, up) - centre, axis=1)  # (N,) from the post's axis
     high = points @ up > bottom + ROD_LOWEST * height
-    return _rods_in(points[(off > radius + ROD_CLEARANCE_M) & high], centre, radius, up, True)
+    rods = _rods_in(
+        points[(off > radius + ROD_CLEARANCE_M) & high], centre, radius, up, True, viewpoint
+    )
+    # a rod longer than the object is tall is no branch of it: a line through stray points
+    # far off (a 1.2-1.5 m "rod" through the background pixels a rendered tree's mask held)
+    return [rod for rod in rods if rod.length_m <= height]
 
 
 def _rods_in(
-    candidates: np.ndarray, centre: np.ndarray, radius: float, up: np.ndarray, split: bool
+    candidates: np.ndarray,
+    centre: np.ndarray,
+    radius: float,
+    up: np.ndarray,
+    split: bool,
+    viewpoint: np.ndarray | None = None,
 ) -> list[Rod]:
     """Rods among candidate points (C, 3). A cluster too thick for a rod is two rods joined
     at the post (both leave it at one height): with ``split``, it is clustered again without
@@ -131,12 +143,40 @@ def _rods_in(
         if spread > MAX_ROD_SPREAD_M:
             if split:
                 off = np.linalg.norm(_level(cluster, up) - centre, axis=1)
-                rods += _rods_in(cluster[off > radius + ROOT_SPLIT_M], centre, radius, up, False)
+                far = cluster[off > radius + ROOT_SPLIT_M]
+                rods += _rods_in(far, centre, radius, up, False, viewpoint)
             continue
+        if viewpoint is not None:  # the axis behind what was seen (its spread as measured)
+            rod = rod_from_line(
+                axis_behind(cluster, mean, rod.direction, viewpoint), rod.direction, centre, up
+            )
         length = float(rod.along(cluster).max())
         if length >= MIN_ROD_LENGTH_M:
             rods.append(Rod(rod.root, rod.direction, length, spread))
     return rods
+
+
+def axis_behind(
+    cluster: np.ndarray, mean: np.ndarray, direction: np.ndarray, viewpoint: np.ndarray
+) -> np.ndarray:
+    """A point (3,) on the axis of a round rod whose points ``cluster`` (C, 3) (their mean
+    ``mean``, the rod along ``direction``) a camera at ``viewpoint`` saw. Why: a camera sees a
+    rod's near half only, and the line through those points runs in front of the axis,
+    towards the camera (3.3-4.5 mm on rendered branches of 3.7-7.5 mm radius, SYNTHETIC): the
+    threading then puts the handle's hole that much off the real rod. The near half of a
+    circle of radius r, sampled evenly across (as pixels sample it), has its mean pi/4 r in
+    front of the centre; r is half the points' width across the rod."""
+    look = mean - np.asarray(viewpoint, np.float64)
+    across = np.cross(direction, look)
+    if np.linalg.norm(across) < 1e-9:
+        return mean  # looking along the rod: no cross-section to read
+    across /= np.linalg.norm(across)
+    away = np.cross(across, direction)
+    if away @ look < 0:
+        away = -away
+    width = np.percentile((cluster - mean) @ across, [5, 95])
+    r = min(float(width[1] - width[0]) / 2, MAX_ROD_SPREAD_M)
+    return mean + np.pi / 4 * r * away
 
 
 def _dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
