@@ -1,6 +1,7 @@
 """Service benchmark: end-to-end POST /predict on the real 640x480 frames with every object
-fitted and grasped (per-stage times), a soak with concurrent clients, and the server's resident
-memory as requests accumulate. The in-run baseline is GET /healthz on the same server.
+fitted and grasped (per-stage times), POST /v1/place on rendered 640x480 frames of the three
+placement tasks, a soak with concurrent clients, and the server's resident memory as requests
+accumulate. The in-run baseline is GET /healthz on the same server.
 
     python bench/service.py [--repeats 3] [--clients 4] [--soak-s 60]
 """
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -71,6 +73,30 @@ def payload(folder: Path) -> dict:
     }
 
 
+def place_frames(folder: Path) -> list[tuple[str, str, str, Path]]:
+    """A rendered 640x480 frame (SYNTHETIC) of each placement task, as bench/placement.py
+    renders its first: both objects upright on a table, apart, a D435 looking down at 50 degrees
+    from 0.9 m; saved under ``folder``. (task, child, parent, frame folder) each."""
+    from bench.placement import instance
+    from warpgrasp import synthetic
+    from warpgrasp.models.zoo.place_demos import TASKS
+
+    out = []
+    for task, (child, parent) in TASKS.items():
+        rng = np.random.default_rng([0, sum(map(ord, task)), 2, 0])
+        meshes = {child: instance(child, 0), parent: instance(parent, 3)}
+        make = lambda c, _s, m=meshes: m[c].copy()  # noqa: E731
+        try:
+            objs = synthetic.place_objects([parent, child], rng, area=0.35, make=make)
+        except RuntimeError:  # two large objects: a wider table, as bench/placement.py does
+            objs = synthetic.place_objects([parent, child], rng, area=0.6, make=make)
+        centre = (objs[0].pose[:2, 3] + objs[1].pose[:2, 3]) / 2
+        camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
+        scene = synthetic.render(objs, synthetic.D435_640, camera, rng, method="raycast")
+        out.append((task, child, parent, scene.frame.save(folder / task)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
@@ -123,6 +149,33 @@ def main() -> None:
                 ]
             )
             print(rows[-1], flush=True)
+        place_rows = []
+        with tempfile.TemporaryDirectory() as tmp:
+            for task, child, parent, folder in place_frames(Path(tmp)):
+                form = payload(folder)
+                form["data"]["request"] = json.dumps({"child": child, "parent": parent})
+                lat, stages, codes_place = [], [], []
+                for _ in range(args.repeats):
+                    t1 = time.perf_counter()
+                    r = httpx.post(f"{url}/v1/place", **form, timeout=300)
+                    lat.append(time.perf_counter() - t1)
+                    requests += 1
+                    codes_place.append(r.status_code)
+                    if r.status_code == 200:
+                        stages.append(r.json()["timings_ms"])
+                st = {k: np.median([x[k] for x in stages]) for k in stages[0]} if stages else {}
+                place_rows.append(
+                    [
+                        task,
+                        ", ".join(str(c) for c in sorted(set(codes_place))),
+                        f"{np.median(lat):.2f}",
+                        f"{st.get('perception_ms', 0) / 1000:.2f}",
+                        f"{st.get('shape_ms', 0) / 1000:.2f}",
+                        f"{st.get('placement_ms', 0):.0f}",
+                        f"{st.get('grasp_ms', 0):.0f}",
+                    ]
+                )
+                print(place_rows[-1], flush=True)
         rss.append((f"after {requests} requests", rss_mb(pid)))
         speed_ms.append(machine_speed_ms(frames[0]))
         codes: dict[int, int] = {}
@@ -165,12 +218,31 @@ def main() -> None:
         ],
         rows,
     )
+    place_text = table(
+        [
+            "task",
+            "status",
+            "POST /v1/place s (median)",
+            "perception s",
+            "shape s",
+            "placement ms",
+            "grasp ms",
+        ],
+        place_rows,
+    )
     soak = (
         f"{args.clients} clients for {soak_s:.0f} s: status codes {json.dumps(codes)}; "
         f"{codes.get(200, 0) / soak_s:.2f} successful frames/s"
     )
     mem = ", ".join(f"{k}: {v:.0f} MiB" for k, v in rss)
-    print(text, soak, mem, f"machine speed {speed_ms[0]:.1f} / {speed_ms[1]:.1f} ms", sep="\n")
+    print(
+        text,
+        place_text,
+        soak,
+        mem,
+        f"machine speed {speed_ms[0]:.1f} / {speed_ms[1]:.1f} ms",
+        sep="\n",
+    )
     write_section(
         "service",
         f"""## Service end to end (`bench/service.py`)
@@ -187,6 +259,13 @@ requests do, but tells a slow phase of the machine from a fast one. Targets: med
 3 s per frame; no errors but 503s under 4 concurrent clients; resident memory under 2.5 GiB.
 
 {text}
+
+`POST /v1/place` on one rendered 640x480 frame (SYNTHETIC: our renderer and sensor model) of each
+placement task, both objects upright on the table, {args.repeats} times each, the same server
+(target: median at most 3 s). Placement ms: the transfer and refinement after the fits; grasp
+ms: the pick grasp that leaves the placement possible, and the place poses.
+
+{place_text}
 
 Soak: {soak}. Resident memory: {mem}.
 """,
