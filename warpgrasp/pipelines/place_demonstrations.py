@@ -23,8 +23,7 @@ from ..models.placing.demonstration import (
 from ..models.placing.rods import Rod, find_rods, rod_touched
 from ..models.placing.selection import surface_gap_m
 from .demonstrations import DemonstrationStore
-from .placement import FittedPair, PlacementError, categories, fit_pair, rod_cloud
-from .shape import ShapedObject
+from .placement import FittedPair, PlacementError, categories, fit_pair, other_masks, rod_cloud
 
 if TYPE_CHECKING:
     from .predict import Pipeline
@@ -58,19 +57,21 @@ def placement_store(demonstrations_dir: str | Path) -> DemonstrationStore[PlaceD
 def _demonstrated_rod(
     pipeline: Pipeline,
     frame: RGBDFrame,
-    parent: ShapedObject,
+    pair: FittedPair,
     child_placed: np.ndarray,
-    up: np.ndarray | None,
 ) -> Rod | None:
     """The rod of the parent seen in ``frame`` that the placed child (its fitted points (N, 3)
     at the placement) hangs on: the one at least ROD_SHARE of the parent's contact points lie
     on (a mug's handle on a tree's branch); None for a placement that is not on a rod (a bowl
     on a mug's rim) or a parent not fitted upright."""
+    parent, up = pair.parent, pair.up
     if up is None or parent.fit is None or parent.fit.mode != "upright":
         return None
     dist, _ = cKDTree(child_placed).query(parent.fit.completed, distance_upper_bound=CONTACT_M)
     contact = parent.fit.completed[np.isfinite(dist)]
-    rods = find_rods(rod_cloud(pipeline, frame, parent), up, np.zeros(3))  # camera frame
+    others = other_masks(pair)  # the child among them: placed, it hangs on the parent
+    cloud = rod_cloud(pipeline, frame, parent, others, up, pair.offset)
+    rods = find_rods(cloud, up, np.zeros(3))  # the camera's frame
     return rod_touched(rods, contact, max(5, int(np.ceil(ROD_SHARE * len(contact)))))
 
 
@@ -115,7 +116,7 @@ def record_place_demonstration(
     if motion is None and pair.up is not None and pre_place_m is None:
         pre = pair.up * PRE_PLACE_M
     wanted = c_fit.completed @ move[:3, :3].T + move[:3, 3]  # the child's fit, placed
-    rod = _demonstrated_rod(pipeline, frame, pair.parent, wanted, pair.up)
+    rod = _demonstrated_rod(pipeline, frame, pair, wanted)
     try:
         demo = record_placement(
             name,

@@ -199,6 +199,16 @@ def rod_cloud(
     return parent.cloud.points if cloud is None else cloud.points
 
 
+def other_masks(pair: FittedPair) -> list[np.ndarray]:
+    """What the parent's rod cloud must not take in: the child, and the objects standing on the
+    table beside the parent (not the pieces of it the segmenter cut off, which float)."""
+    return [
+        o.cloud.mask
+        for k, o in enumerate(pair.objects)
+        if k == pair.child_id or (k != pair.parent_id and _stands(o, pair.up, pair.offset))
+    ]
+
+
 def _stands(obj: ShapedObject, up: np.ndarray | None, offset: float | None) -> bool:
     """Does the object stand on the table (its lowest points within STANDS_M of it)? What
     does not is a piece of something (a branch the segmenter cut off) or rests on another."""
@@ -278,13 +288,8 @@ def place(
     timings = {"perception_ms": pair.perception_s * 1000, "shape_ms": pair.shape_s * 1000}
     if demo.rod is None:
         parent_seen = parent.cloud.points
-    else:  # what the parent must not take in: the objects standing on the table beside it
-        others = [
-            o.cloud.mask
-            for k, o in enumerate(pair.objects)
-            if k == ci or (k != pi and _stands(o, up, offset))
-        ]
-        parent_seen = rod_cloud(pipeline, frame, parent, others, up, offset)
+    else:
+        parent_seen = rod_cloud(pipeline, frame, parent, other_masks(pair), up, offset)
     placement = predict_placement(
         demo, child.fit, parent.fit, refine=request.refine,
         child_observed=child.cloud.points, parent_observed=parent_seen,
