@@ -153,6 +153,37 @@ def run_task(task: str, trials: int, seed: int, real_mugs: bool = False) -> dict
     return out
 
 
+def rendered_frame(task: str, i: int, seed: int, real_mugs: bool = False) -> tuple:
+    """Trial ``i``'s rendered frame of a task (SYNTHETIC): its meshes by category, the parent
+    and the child as placed (synthetic.SceneObject), the camera's pose and the scene: both
+    objects upright at random yaws on a table, apart, a D435 at 640x480 (ray-cast, the sensor
+    model on top) looking down at 50 degrees from 0.9 m."""
+    from warpgrasp import synthetic
+
+    child_cat, parent_cat = TASKS[task]
+    rng = np.random.default_rng([seed, sum(map(ord, task)), 2, i])
+    ci, pi = i % INSTANCES, (i * 7 + 3) % INSTANCES
+    meshes = {
+        child_cat: instance(child_cat, ci, real_mugs),
+        parent_cat: instance(parent_cat, pi, real_mugs),
+    }
+    make = lambda c, _s, m=meshes: m[c].copy()  # noqa: E731
+    try:
+        parent_obj, child_obj = synthetic.place_objects(
+            [parent_cat, child_cat], rng, area=0.35, make=make
+        )
+    except RuntimeError:  # two large objects (a real mug and a wide bowl): a wider table
+        parent_obj, child_obj = synthetic.place_objects(
+            [parent_cat, child_cat], rng, area=0.6, make=make
+        )
+    centre = (parent_obj.pose[:2, 3] + child_obj.pose[:2, 3]) / 2
+    camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
+    scene = synthetic.render(
+        [parent_obj, child_obj], synthetic.D435_640, camera, rng, method="raycast"
+    )
+    return meshes, parent_obj, child_obj, camera, scene
+
+
 def run_task_rendered(
     task: str, trials: int, seed: int, real_mugs: bool = False
 ) -> dict[str, list]:
@@ -162,7 +193,6 @@ def run_task_rendered(
     D435 at 640x480 (ray-cast, the sensor model on top); the child is teleported by the motion
     the pipeline answers, in the world frame. A frame where the pipeline finds no child or
     parent fails as "not found"."""
-    from warpgrasp import synthetic
     from warpgrasp.pipelines.factory import build_pipeline, bundled_models
     from warpgrasp.pipelines.placement import PlacementError
     from warpgrasp.results import PlaceRequest
@@ -174,27 +204,10 @@ def run_task_rendered(
     sims: dict[tuple[int, int], PlacementSimulator] = {}
     out: dict[str, list] = defaultdict(list)
     for i in range(trials):
-        rng = np.random.default_rng([seed, sum(map(ord, task)), 2, i])
         ci, pi = i % INSTANCES, (i * 7 + 3) % INSTANCES
-        meshes = {
-            child_cat: instance(child_cat, ci, real_mugs),
-            parent_cat: instance(parent_cat, pi, real_mugs),
-        }
+        meshes, parent_obj, child_obj, camera, scene = rendered_frame(task, i, seed, real_mugs)
         if (ci, pi) not in sims:
             sims[ci, pi] = PlacementSimulator(meshes[child_cat], meshes[parent_cat], cfg)
-        try:
-            parent_obj, child_obj = synthetic.place_objects(
-                [parent_cat, child_cat], rng, area=0.35, make=lambda c, _s, m=meshes: m[c].copy()
-            )
-        except RuntimeError:  # two large objects (a real mug and a wide bowl): a wider table
-            parent_obj, child_obj = synthetic.place_objects(
-                [parent_cat, child_cat], rng, area=0.6, make=lambda c, _s, m=meshes: m[c].copy()
-            )
-        centre = (parent_obj.pose[:2, 3] + child_obj.pose[:2, 3]) / 2
-        camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
-        scene = synthetic.render(
-            [parent_obj, child_obj], synthetic.D435_640, camera, rng, method="raycast"
-        )
         t0 = time.perf_counter()
         try:
             result = pipeline.place(scene.frame, PlaceRequest(child=child_cat, parent=parent_cat))

@@ -74,25 +74,14 @@ def payload(folder: Path) -> dict:
 
 
 def place_frames(folder: Path) -> list[tuple[str, str, str, Path]]:
-    """A rendered 640x480 frame (SYNTHETIC) of each placement task, as bench/placement.py
-    renders its first: both objects upright on a table, apart, a D435 looking down at 50 degrees
-    from 0.9 m; saved under ``folder``. (task, child, parent, frame folder) each."""
-    from bench.placement import instance
-    from warpgrasp import synthetic
+    """bench/placement.py's first rendered frame of each placement task (SYNTHETIC), saved
+    under ``folder``: (task, child, parent, frame folder) each."""
+    from bench.placement import rendered_frame
     from warpgrasp.models.zoo.place_demos import TASKS
 
     out = []
     for task, (child, parent) in TASKS.items():
-        rng = np.random.default_rng([0, sum(map(ord, task)), 2, 0])
-        meshes = {child: instance(child, 0), parent: instance(parent, 3)}
-        make = lambda c, _s, m=meshes: m[c].copy()  # noqa: E731
-        try:
-            objs = synthetic.place_objects([parent, child], rng, area=0.35, make=make)
-        except RuntimeError:  # two large objects: a wider table, as bench/placement.py does
-            objs = synthetic.place_objects([parent, child], rng, area=0.6, make=make)
-        centre = (objs[0].pose[:2, 3] + objs[1].pose[:2, 3]) / 2
-        camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
-        scene = synthetic.render(objs, synthetic.D435_640, camera, rng, method="raycast")
+        scene = rendered_frame(task, 0, 0)[-1]
         out.append((task, child, parent, scene.frame.save(folder / task)))
     return out
 

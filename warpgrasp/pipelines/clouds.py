@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..frames import CameraIntrinsics, RGBDFrame
+from ..models.clustering import dbscan_labels
 from ..models.shape.free_space import FreeSpace
 from .image_boxes import box_of
 
@@ -88,18 +89,6 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.n
     # per-axis bincount sums: several times faster than np.add.at
     sums = np.stack([np.bincount(inverse, points[:, k], len(counts)) for k in range(3)], 1)
     return sums / counts[:, None], inverse
-
-
-def dbscan_labels(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    """DBSCAN labels (P,), -1 for noise (open3d's implementation: fast, multithreaded)."""
-    import open3d as o3d
-
-    if len(points) == 0:
-        return np.zeros(0, dtype=np.int64)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
-    return np.asarray(
-        pcd.cluster_dbscan(eps=eps, min_points=min_points, print_progress=False), dtype=np.int64
-    )
 
 
 def remove_statistical_outliers(

@@ -9,7 +9,8 @@ import numpy as np
 from scipy import ndimage
 
 from ..frames import RGBDFrame
-from .clouds import backproject, dbscan_labels, flying_pixels, voxel_downsample
+from ..models.clustering import dbscan_labels
+from .clouds import backproject, flying_pixels, voxel_downsample
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..clustering import dbscan_labels
+
 POST_BAND = (0.3, 0.6)  # of the height: where the post alone is seen (above the base, below rods)
 ROD_CLEARANCE_M = 0.006  # points this far outside the post's radius may belong to a rod
 ROD_LOWEST = 0.35  # of the height: rods start above this (a tree's base is wide, not a rod)
@@ -130,7 +132,7 @@ def _rods_in(
     its points within ROOT_SPLIT_M of the post."""
     if len(candidates) < MIN_ROD_POINTS:
         return []
-    labels = _dbscan(candidates, CLUSTER_EPS_M, 5)
+    labels = dbscan_labels(candidates, CLUSTER_EPS_M, 5)
     rods = []
     for k in sorted(set(labels) - {-1}):
         cluster = candidates[labels == k]  # (C, 3)
@@ -177,16 +179,6 @@ def axis_behind(
     width = np.percentile((cluster - mean) @ across, [5, 95])
     r = min(float(width[1] - width[0]) / 2, MAX_ROD_SPREAD_M)
     return mean + np.pi / 4 * r * away
-
-
-def _dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    """DBSCAN labels (P,), -1 for noise, by open3d: the same labels as scikit-learn's on a
-    tree's rod candidates, in 0.2 ms against 3.5 (its input checks and parallel setup cost
-    more than the clustering of a few hundred points; most of the rod search's time)."""
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
-    return np.asarray(cloud.cluster_dbscan(eps, min_points, print_progress=False), np.int64)
 
 
 def rod_from_line(
