@@ -6,8 +6,9 @@ project's own code, the physics is pybullet's.
 Per trial: the parent stands upright at a random yaw; the child stands upright at a random yaw
 elsewhere, or is held tilted (roll and pitch within +-60 degrees); both are fitted (the parent
 upright, the child over all rotations when tilted); the child mesh is teleported by the
-predicted motion and let go. Success: touching the parent after 2 s, a bottle within 15 degrees
-of upright, and apart when flipped (no interpenetration). "clear at release" also needs the
+predicted motion and let go. Success: touching the parent and not the table after 2 s (since
+2026-12-21 late: a mug fallen against the tree counted before), a bottle within 15 degrees of
+upright, and apart when flipped (no interpenetration). "clear at release" also needs the
 real meshes to overlap by at most 5 mm where the child is let go (a robot cannot push one
 object 2 cm into another; Bullet's depenetration forgives it).
 
@@ -303,7 +304,10 @@ The original's figures (its own simulation, one demonstration, upright / tilted)
 86 / 83, bowl on mug 82 / 84, bottle in box 62 / 60. Since 2026-12-21 the child collides
 through finer convex parts (V-HACD at 1,000,000 voxels: at the grasping default a mug's handle
 hole was shut): figures before that date were measured in a simulation that failed mugs hung
-right, and compare with these only roughly.
+right, and compare with these only roughly. Since the evening of 2026-12-21 a child touching
+the table at the end fails ("on the table"): before, a mug fallen against the tree's base or a
+bowl slid off the mug's rim and leaning on it counted as placed (on 30 rendered frames: 3 mugs,
+6 bowls).
 
 {table(CLEAN_COLUMNS, rows) if rows else "(not run)"}
 

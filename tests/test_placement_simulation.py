@@ -1,5 +1,6 @@
 """The placement trial's verdicts in pybullet: a bottle stood in a box is placed, one let go
-beside it touches nothing, one laid down in it is tilted."""
+beside it touches nothing, one laid down in it is tilted; a mug hung on a branch hangs, one
+beside it falls off, one against the tree's base is on the table."""
 
 from __future__ import annotations
 
@@ -64,3 +65,21 @@ def test_a_mug_hung_by_its_handle_on_a_branch_hangs() -> None:
     assert hung.success and hung.reason == "placed", hung
     beside = sim.trial(np.eye(4), _pose(rot, root + 0.06 * d - rot @ hole + [0.0, 0.04, 0.0]))
     assert not beside.success and beside.reason == "fell off", beside
+
+
+def test_a_mug_fallen_against_the_tree_is_on_the_table() -> None:
+    """A mug that missed the branch and stands on the table against the tree's base touches
+    the tree after the settling: not a placement (the bench counted 3 of 8 such rendered
+    trials as placed before the table was checked)."""
+    mug = procedural.generate("mug", procedural.HELD_OUT_SEED_START + 3)
+    tree = trimesh.util.concatenate(
+        [
+            trimesh.creation.cylinder(0.07, 0.015, transform=_pose(np.eye(3), [0, 0, 0.0075])),
+            trimesh.creation.cylinder(0.012, 0.3, transform=_pose(np.eye(3), [0, 0, 0.15])),
+        ]
+    )
+    sim = PlacementSimulator(mug, tree)
+    body = float(np.abs(mug.vertices[:, 1]).max())  # the handle points along x
+    against = _pose(np.eye(3), [0.0, 0.07 + body + 0.001, -mug.bounds[0, 2] + 0.002])
+    out = sim.trial(np.eye(4), against)
+    assert not out.success and out.reason == "on the table", out

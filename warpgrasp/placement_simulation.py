@@ -1,7 +1,9 @@
 """Placement trials in pybullet (the ``sim`` extra), with the protocol of the original work
 (METHOD.md §3b): the parent stands fixed on the table, the child is teleported to the predicted
-pose and let go. Success: after 2 s the child touches the parent (it did not fall off), a bottle
-stands within 15 degrees of upright, and the two do not interpenetrate. The interpenetration
+pose and let go. Success: after 2 s the child touches the parent (it did not fall off) and not
+the table (a mug that missed the branch and came to rest against the tree's base touches the
+tree too: METHOD.md's "A touches B" read alone counted it), a bottle stands within 15 degrees
+of upright, and the two do not interpenetrate. The interpenetration
 test is the original's flip: turn the pair upside down (here: reverse gravity, the parent
 fixed, friction off) and they must come apart; pieces stuck inside one another do not.
 
@@ -120,6 +122,8 @@ class PlacementSimulator:
             return PlaceTrialResult(
                 False, "fell off" if pos[2] < start[2] - 0.02 else "not touching", drop
             )
+        if pb.getContactPoints(child, table, physicsClientId=c):
+            return PlaceTrialResult(False, "on the table", drop)
         if cfg.max_tilt_deg is not None:
             up = np.array(pb.getMatrixFromQuaternion(quat)).reshape(3, 3) @ (
                 child_pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
