@@ -314,3 +314,54 @@ def test_what_is_attached_to_the_tree_joins_its_cloud_and_a_neighbour_does_not()
     # nothing of the table or the background: at most the few edge pixels the tree's own
     # mask leaves out (its silhouette fattened by the sensor)
     assert (grown & (scene.masks < 0)).sum() < 0.05 * whole.sum()
+
+
+def _hung_on_branch_zero(mug: trimesh.Trimesh, tree: trimesh.Trimesh) -> np.ndarray:
+    """Where a mug (its own frame, handle +x) hangs on a tree's branch 0 (the tree's frame):
+    as the bundled demonstration hangs it, lowered until it touches (4, 4)."""
+    from warpgrasp.models.placing.contact import Contact, Surface
+    from warpgrasp.models.zoo.place_demos import DOWN, _branch
+
+    tree_pts = np.asarray(trimesh.sample.sample_surface(tree, 30000, seed=0)[0])
+    centre, d = _branch(tree_pts)
+    level = np.cross(d, UP)
+    up = np.cross(level / np.linalg.norm(level), d)
+    rot = np.column_stack([up, d, np.cross(up, d)])  # the handle up, its hole along the branch
+    reach = float(np.linalg.norm(tree_pts[:, :2], axis=1).max())
+    hole = _hole(np.asarray(trimesh.sample.sample_surface(mug, 30000, seed=0)[0]))
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, centre + d * 0.15 * reach - rot @ hole
+    hung = mug.copy().apply_transform(pose)
+    drop = Contact(
+        Surface.from_mesh(hung.vertices, hung.faces), Surface.from_mesh(tree.vertices, tree.faces)
+    ).travel_until_contact(DOWN)
+    pose[:3, 3] += DOWN * drop
+    return pose
+
+
+@pytest.mark.slow
+def test_a_mug_hung_on_a_rendered_tree_is_recorded_on_the_branch_seen():
+    """A user demonstration from a rendered frame of a procedural mug and tree standing apart,
+    with the mug's true motion onto the tree's branch: the recording holds the branch seen
+    (``on_rod``), so that it is carried to the branch seen on another tree. Before, the rod was
+    the one most of the parent's points near the placed mug lay on, and the post and base
+    there outnumber the branch (2,647 points, 361 on the branch: never 20%): no recording from
+    a frame was ever on a rod."""
+    from warpgrasp import synthetic
+    from warpgrasp.pipelines.factory import build_pipeline, bundled_models
+    from warpgrasp.pipelines.place_demonstrations import record_place_demonstration
+    from warpgrasp.settings import Settings
+
+    rng = np.random.default_rng(4)  # branch 0 in view (on seeds 6 and 8 it is not)
+    tree, mug = synthetic.place_objects(["mug_tree", "mug"], rng, area=0.35)
+    centre = (tree.pose[:2, 3] + mug.pose[:2, 3]) / 2
+    camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
+    scene = synthetic.render([tree, mug], synthetic.D435_640, camera, rng, method="raycast")
+    own = lambda o: o.mesh.copy().apply_transform(np.linalg.inv(o.pose))  # noqa: E731
+    hang = tree.pose @ _hung_on_branch_zero(own(mug), own(tree))  # the mug's frame -> world
+    pipeline = build_pipeline(Settings(), bundled_models())
+    demo = record_place_demonstration(
+        pipeline, scene.frame, "mug", "mug_tree", "hung",
+        motion=hang @ np.linalg.inv(mug.pose), world=True,
+    )  # fmt: skip
+    assert demo.metadata["on_rod"] is True

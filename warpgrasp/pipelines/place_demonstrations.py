@@ -10,17 +10,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..frames import FrameError, RGBDFrame, parse_pose
 from ..models.placing.demonstration import (
-    CONTACT_M,
     PlaceDemonstration,
     PlaceDemonstrationError,
     record_placement,
     transfer_placement,
 )
-from ..models.placing.rods import Rod, find_rods, rod_touched
+from ..models.placing.rods import ON_ROD_M, Rod, find_rods, rod_touched
 from ..models.placing.selection import surface_gap_m
 from .demonstrations import DemonstrationStore
 from .placement import FittedPair, PlacementError, categories, fit_pair, other_masks, rod_cloud
@@ -39,9 +37,12 @@ if TYPE_CHECKING:
 SELF_ERROR_WARN_MM = 5.0
 SELF_CHECK_SEEDS = (1, 2, 3)  # the independent searches a recording is checked by
 PRE_PLACE_M = 0.05  # without a given pre-place offset, the last motion starts this far back
-# a placement whose contact lies this much on one rod hangs on it (the bundled mug on its
-# tree: 28 of 100 contact points within 1.5 cm of the branch's axis, the rest on the post)
-ROD_SHARE = 0.2
+# a mug's handle around the branch it hangs on: 1.9-5.9% of the fitted mug's points within
+# ON_ROD_M of the branch's axis on rendered trees, 0.1-0.3% near the tree's other branches
+ROD_CHILD_SHARE = 0.01
+# ... and as many above the axis as below it, at least this share each: a hung mug 303 and 458
+# of 761, a rendered bowl set on a mug over its handle (found as a rod) 109 and 0
+ROD_ENCLOSED = 0.1
 PLACEMENTS_FOLDER = "placements"  # under the grasp demonstrations' folder
 
 
@@ -61,18 +62,32 @@ def _demonstrated_rod(
     child_placed: np.ndarray,
 ) -> Rod | None:
     """The rod of the parent seen in ``frame`` that the placed child (its fitted points (N, 3)
-    at the placement) hangs on: the one at least ROD_SHARE of the parent's contact points lie
-    on (a mug's handle on a tree's branch); None for a placement that is not on a rod (a bowl
-    on a mug's rim) or a parent not fitted upright."""
+    at the placement) hangs on: the one at least ROD_CHILD_SHARE of the child's points lie
+    on, above and below its axis (a mug's handle around a tree's branch); None for a
+    placement that is not on a rod (a bowl on a mug's rim) or a parent not fitted upright.
+
+    Why the child's points and not the parent's: the parent's points near the child are its
+    post and base as much as the branch (2,000-2,600 of them within CONTACT_M of a mug hung on
+    a rendered tree, 350-360 on the branch), and a fitted tree's branches need not be where
+    the seen ones are; the handle closes around the seen rod whatever the fit."""
     parent, up = pair.parent, pair.up
     if up is None or parent.fit is None or parent.fit.mode != "upright":
         return None
-    dist, _ = cKDTree(child_placed).query(parent.fit.completed, distance_upper_bound=CONTACT_M)
-    contact = parent.fit.completed[np.isfinite(dist)]
     others = other_masks(pair)  # the child among them: placed, it hangs on the parent
     cloud = rod_cloud(pipeline, frame, parent, others, up, pair.offset)
     rods = find_rods(cloud, up, np.zeros(3))  # the camera's frame
-    return rod_touched(rods, contact, max(5, int(np.ceil(ROD_SHARE * len(contact)))))
+    least = max(5, int(np.ceil(ROD_CHILD_SHARE * len(child_placed))))
+    rod = rod_touched(rods, child_placed, least)
+    if rod is None:
+        return None
+    # hung on it, the child closes around the rod: its points near the axis lie above it and
+    # below it (a handle's arc over a branch, the body under it); a bowl resting over a mug's
+    # handle has none below
+    near = child_placed[rod.distance(child_placed) < ON_ROD_M]
+    lift = np.asarray(up, np.float64) - (up @ rod.direction) * rod.direction
+    side = (near - rod.root) @ (lift / np.linalg.norm(lift))
+    enclosed = min(int((side < 0).sum()), int((side > 0).sum()))
+    return rod if enclosed >= ROD_ENCLOSED * len(near) else None
 
 
 def record_place_demonstration(
