@@ -132,6 +132,15 @@ def test_overlap_depth_and_separation():
     offset = contact.separate()
     assert offset[2] > 0.003 and np.abs(offset[:2]).max() < 0.002  # straight up, about 5 mm
     assert contact.penetration_m(offset) <= TOLERANCE_M
+    # a block sunk into a slab's edge: the least way out goes sideways (it is 5 mm in across,
+    # 15 mm down; measured 4 mm across and 4 up); along the up axis alone it is lifted out,
+    # and not farther than asked
+    corner = Contact(_box_surface([0.05, 0.05, 0.05], [0.12, 0, 0.02]), slab)
+    assert np.abs(corner.separate()[:2]).max() > 0.003
+    up = corner.separate(along=np.array([0.0, 0.0, 2.0]))
+    assert np.abs(up[:2]).max() == 0.0 and 0.0125 < up[2] < 0.0175
+    assert corner.penetration_m(up) <= TOLERANCE_M
+    assert corner.separate(along=np.array([0.0, 0.0, 1.0]), longest_m=0.005)[2] == 0.005
     # resting: it can be lowered by the gap and no further
     lifted = Contact(_box_surface([0.05, 0.05, 0.05], [0, 0, 0.045]), slab)
     assert abs(lifted.travel_until_contact(np.array([0, 0, -1.0])) - 0.01) < 0.0015
@@ -236,3 +245,36 @@ def test_an_upright_transfer_keeps_the_demonstrated_attitude():
         return np.degrees(np.arccos(np.clip((rot @ attitude.T @ up) @ up, -1, 1)))
 
     assert tilt_deg(kept) < 1e-6 and tilt_deg(free) > 15
+
+
+@pytest.mark.slow
+def test_a_child_demonstrated_on_the_parents_axis_goes_onto_the_new_parents_axis():
+    """The bundled bowl on mug: on other shapes of both (latents drawn from the models' own
+    spread) the fit of the virtual points alone leaves the bowl off the mug's axis (measured
+    0.8-3.2 mm here, 7-14 mm on rendered frames, where such bowls slid off the rim); carried as
+    demonstrated, it is back on the axis at the fitted height. A demonstration off the axis
+    keeps its offset."""
+    bowl, mug = load_model("bowl"), load_model("mug")
+    demo = next(d for d in load_bundled_placements() if d.name == "bowl_on_mug")
+    rng = np.random.default_rng(1)
+    parent_pose = _pose(axis_angle([0, 0, 1], 0.7), [0.1, -0.2, 0.5])
+    for _ in range(4):
+        zb = rng.normal(size=bowl.num_components) * np.sqrt(bowl.explained_variance)
+        zm = rng.normal(size=mug.num_components) * np.sqrt(mug.explained_variance)
+        parent = mug.instance_points(zm) @ parent_pose[:3, :3].T + parent_pose[:3, 3]
+        pred = transfer_placement(
+            demo, bowl.instance_points(zb), np.eye(4), parent, parent_pose, upright=True
+        )
+        local = np.linalg.inv(parent_pose) @ pred.pose  # the bowl in the mug's frame
+        assert np.linalg.norm(local[:2, 3]) < 1e-6
+        assert abs(local[2, 3] - demo.child_in_parent[2, 3]) < 0.03  # at a fitted height
+    pose, pre = child_pose_at_rest("bowl_on_mug", bowl, mug)
+    pose[:3, 3] += [0.02, 0.0, 0.0]  # recorded 2 cm off the axis
+    aside = record_placement(
+        "aside", "bowl", "mug", bowl.instance_points() @ pose[:3, :3].T + pose[:3, 3], pose,
+        np.ones(3), mug.instance_points(), np.eye(4), pre,
+    )  # fmt: skip
+    pred = transfer_placement(
+        aside, bowl.instance_points(zb), np.eye(4), mug.instance_points(zm), np.eye(4), True
+    )
+    assert 0.015 < np.linalg.norm(pred.pose[:2, 3]) < 0.025

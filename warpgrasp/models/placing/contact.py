@@ -107,11 +107,17 @@ class Contact:
         d1, _, d2, _ = self.depths(np.zeros(3) if offset is None else np.asarray(offset, float))
         return float(max(0.0, -min(d1.min(), d2.min())))
 
-    def separate(self, iterations: int = 4) -> np.ndarray:
+    def separate(
+        self, iterations: int = 4, along: np.ndarray | None = None, longest_m: float = 0.02
+    ) -> np.ndarray:
         """A short translation (3,) of the child that leaves no interpenetration deeper than
         TOLERANCE_M: the direction from Gauss-Newton on the linearised depths, the length the
         least along it that clears them (the full Gauss-Newton steps overshot twofold on a
-        resized bowl on a mug: 10.5 mm for a 4.6 mm overlap)."""
+        resized bowl on a mug: 10.5 mm for a 4.6 mm overlap). With ``along`` (3,), only along
+        that direction, at most ``longest_m`` (then that length: not cleared)."""
+        if along is not None:
+            up = np.asarray(along, np.float64) / np.linalg.norm(along)
+            return up * self._clearing(np.zeros(3), up, longest_m)
         offset = np.zeros(3)
         for _ in range(iterations):
             d1, n1, d2, n2 = self.depths(offset)

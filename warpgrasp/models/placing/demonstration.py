@@ -30,6 +30,9 @@ PLACE_FORMAT_VERSION = 1
 CONTACT_M = 0.03  # child-parent pairs closer than this define the placement
 MAX_PAIRS = 100
 NEIGHBOURS = 10
+# a demonstration whose child stands this close to the parent's vertical axis put it on the
+# axis (a bowl centred on a mug, a bottle in the middle of a box): see transfer_placement
+COAXIAL_M = 0.005
 
 
 class PlaceDemonstrationError(ValueError):
@@ -271,6 +274,7 @@ class PlacementPrediction:
     pre_place: np.ndarray  # (4, 4) the child's pose where the last motion starts
     residual_m: float  # RMS of the Kabsch fit: how far the instances ask for another placement
     demonstration: str
+    axis: np.ndarray | None = None  # (3,) the parent's up, where the child was put on its axis
 
 
 def transfer_placement(
@@ -303,6 +307,7 @@ def transfer_placement(
         axis=1
     )  # (P, 3), child frame
     target = np.asarray(parent_completed, np.float64)[demo.parent_indices]  # (P, 3)
+    axis = None
     if attitude is not None:
         pose = np.eye(4)
         pose[:3, :3] = attitude
@@ -311,10 +316,21 @@ def transfer_placement(
         parent_rot = np.asarray(parent_pose, np.float64)[:3, :3]
         attitude = parent_rot @ demo.child_in_parent[:3, :3]  # the demonstrated one, here
         pose = kabsch_about(virtual, target, attitude, parent_rot[:, 2])
+        lateral = demo.child_in_parent[:3, 3].copy()
+        lateral[2] = 0.0
+        if np.linalg.norm(lateral) < COAXIAL_M:
+            # demonstrated on the parent's axis, so here too, at the height fitted: the fit
+            # of the virtual points put rendered bowls 7-14 mm off their mug's axis (their
+            # shapes are not the demonstrated ones), and those bowls slid off the rim
+            up = axis = parent_rot[:, 2]
+            origin = np.asarray(parent_pose, np.float64)[:3, 3] + parent_rot @ lateral
+            pose[:3, 3] = origin + ((pose[:3, 3] - origin) @ up) * up
     else:
         pose = kabsch(virtual, target)
     moved = virtual @ pose[:3, :3].T + pose[:3, 3]
     residual = float(np.sqrt(np.mean(np.sum((moved - target) ** 2, axis=1))))
     pre = pose.copy()
     pre[:3, 3] += np.asarray(parent_pose, np.float64)[:3, :3] @ demo.pre_place_m
-    return PlacementPrediction(pose, pose @ np.linalg.inv(child_pose), pre, residual, demo.name)
+    return PlacementPrediction(
+        pose, pose @ np.linalg.inv(child_pose), pre, residual, demo.name, axis
+    )
