@@ -140,10 +140,10 @@ def predict_placement(
         offset = threading_offset(_moved(child.completed, motion), anchor.rod)
     else:
         # a child put on the parent's axis is lifted out along it: moved across, it leaves the
-        # axis it was put on (a bowl centred on a mug was pushed 5-20 mm sideways off the rim)
-        # (not cleared within REFINE_MAX_M: longer, and left undone below)
-        along_m = 1.5 * REFINE_MAX_M
-        offset = contact.separate(along=pred.axis, longest_m=along_m) if refine else np.zeros(3)
+        # axis it was put on (a bowl centred on a mug was pushed 5-20 mm sideways off the rim).
+        # Searched past REFINE_MAX_M, so that a lift that does not clear is left undone below
+        longest = 1.5 * REFINE_MAX_M
+        offset = contact.separate(along=pred.axis, longest_m=longest) if refine else np.zeros(3)
     if np.linalg.norm(offset) > REFINE_MAX_M:
         offset = np.zeros(3)
     shift = np.eye(4)
