@@ -87,3 +87,74 @@ def test_a_category_every_yaw_maps_onto_itself_is_not_swept(stage, mug_view, mon
     can_fit = object()  # never read: a can is not swept
     assert stage.sweep_yaw({0: ("can", can_fit)}, [mug_view], UP, REFINE_FIT) == {}  # type: ignore[dict-item]
     assert calls == []
+
+
+HIDDEN_AT = np.array([0.35, 0.0, -0.3])  # the mug's base in the camera's frame (camera at 0)
+
+
+@pytest.fixture(scope="module")
+def hidden_handle_view() -> ObjectCloud:
+    """The held-out mug at yaw 0 (its handle along +x) seen from a camera at the origin above
+    and in front of it: the handle points straight away from the camera, hidden behind the
+    body. 1,500 points with 1 mm noise."""
+    mesh = procedural.generate("mug", procedural.HELD_OUT_SEED_START + 4)
+    mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
+    rng = np.random.default_rng(0)
+    pts = procedural.partial_view(mesh, 1500, rng, view_dir=HIDDEN_AT + mesh.bounds.mean(0))
+    return ObjectCloud(pts + HIDDEN_AT, np.zeros((4, 4), bool), (0, 0, 1, 1))
+
+
+@pytest.fixture(scope="module")
+def handle_shown_fit(stage, hidden_handle_view):
+    """The search's fit of the hidden-handle view: its lowest objective turns the handle
+    towards the camera, where the frame would show it and shows nothing."""
+    cfg = replace(REFINE_FIT, mode="upright", coarse_steps=60)
+    fit = fit_batch([stage.fitters["mug"]], [hidden_handle_view.points], UP, cfg, None)[0]
+    # the premise, measured: 165 degrees off, the handle in view and unseen
+    assert off_deg(handle_yaw_deg(fit.pose), 0.0) > 120.0
+    assert stage._handle_in_view_unseen("mug", fit, hidden_handle_view)
+    return fit
+
+
+def test_a_hidden_handle_fitted_in_view_is_turned_to_face_straight_away(
+    stage, hidden_handle_view, handle_shown_fit
+) -> None:
+    refine = replace(REFINE_FIT, mode="upright")
+    changed = stage.sweep_yaw({0: ("mug", handle_shown_fit)}, [hidden_handle_view], UP, refine)
+    fit = changed[0]
+    # measured: 0.5 degrees off (the search's 165); objective 6.3e-6 m² against 5.3e-6: the
+    # objective alone prefers the contradicted yaw
+    assert off_deg(handle_yaw_deg(fit.pose), 0.0) < 3.0
+    assert not stage._handle_in_view_unseen("mug", fit, hidden_handle_view)
+    assert fit.loss > handle_shown_fit.loss
+    # the turned fit is scored where it stands: its mesh is its points, and its points are
+    # where its pose puts them (the handle along the pose's +x)
+    assert np.allclose(fit.vertices, fit.completed[: len(fit.vertices)])
+    handle = fit.completed[stage._handles["mug"]].mean(axis=0) - fit.pose[:3, 3]
+    assert handle_yaw_deg(fit.pose) == pytest.approx(
+        float(np.degrees(np.arctan2(handle[1], handle[0]))), abs=3.0
+    )
+
+
+def test_without_facing_away_the_hidden_handle_stays_at_the_edge_of_where_it_hides(
+    hidden_handle_view, handle_shown_fit
+) -> None:
+    stage = ShapeStage(
+        {"mug": load_model("mug")}, naming=NamingConfig(face_hidden_handles_away=False)
+    )
+    refine = replace(REFINE_FIT, mode="upright")
+    fit = stage.sweep_yaw({0: ("mug", handle_shown_fit)}, [hidden_handle_view], UP, refine)[0]
+    # measured: 50 degrees off, behind the body; the search's fit was 165 off
+    assert 20.0 < off_deg(handle_yaw_deg(fit.pose), 0.0) < 80.0
+    assert not stage._handle_in_view_unseen("mug", fit, hidden_handle_view)
+
+
+def test_without_the_contradiction_rule_the_handle_stays_in_view(
+    hidden_handle_view, handle_shown_fit, monkeypatch
+) -> None:
+    stage = ShapeStage(
+        {"mug": load_model("mug")}, naming=NamingConfig(face_hidden_handles_away=False)
+    )
+    monkeypatch.setattr(stage, "_handle_in_view_unseen", lambda *a: False)
+    refine = replace(REFINE_FIT, mode="upright")
+    assert stage.sweep_yaw({0: ("mug", handle_shown_fit)}, [hidden_handle_view], UP, refine) == {}
