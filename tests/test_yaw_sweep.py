@@ -112,49 +112,28 @@ def handle_shown_fit(stage, hidden_handle_view):
     fit = fit_batch([stage.fitters["mug"]], [hidden_handle_view.points], UP, cfg, None)[0]
     # the premise, measured: 165 degrees off, the handle in view and unseen
     assert off_deg(handle_yaw_deg(fit.pose), 0.0) > 120.0
-    assert stage._handle_in_view_unseen("mug", fit, hidden_handle_view)
+    assert stage._handle_in_view_unseen("mug", fit, hidden_handle_view, UP)
     return fit
 
 
-def test_a_hidden_handle_fitted_in_view_is_turned_to_face_straight_away(
+def test_a_hidden_handle_fitted_in_view_is_turned_back_behind_the_body(
     stage, hidden_handle_view, handle_shown_fit
 ) -> None:
     refine = replace(REFINE_FIT, mode="upright")
     changed = stage.sweep_yaw({0: ("mug", handle_shown_fit)}, [hidden_handle_view], UP, refine)
     fit = changed[0]
-    # measured: 0.5 degrees off (the search's 165); objective 6.3e-6 m² against 5.3e-6: the
-    # objective alone prefers the contradicted yaw
-    assert off_deg(handle_yaw_deg(fit.pose), 0.0) < 3.0
-    assert not stage._handle_in_view_unseen("mug", fit, hidden_handle_view)
+    # measured: 50 degrees off (the search's 165), at the edge of the yaws that hide
+    # the handle; objective 6.3e-6 m² against 5.3e-6: the objective alone prefers the
+    # contradicted yaw
+    assert off_deg(handle_yaw_deg(fit.pose), 0.0) < 80.0
+    assert not stage._handle_in_view_unseen("mug", fit, hidden_handle_view, UP)
     assert fit.loss > handle_shown_fit.loss
-    # the turned fit is scored where it stands: its mesh is its points, and its points are
-    # where its pose puts them (the handle along the pose's +x)
-    assert np.allclose(fit.vertices, fit.completed[: len(fit.vertices)])
-    handle = fit.completed[stage._handles["mug"]].mean(axis=0) - fit.pose[:3, 3]
-    assert handle_yaw_deg(fit.pose) == pytest.approx(
-        float(np.degrees(np.arctan2(handle[1], handle[0]))), abs=3.0
-    )
-
-
-def test_without_facing_away_the_hidden_handle_stays_at_the_edge_of_where_it_hides(
-    hidden_handle_view, handle_shown_fit
-) -> None:
-    stage = ShapeStage(
-        {"mug": load_model("mug")}, naming=NamingConfig(face_hidden_handles_away=False)
-    )
-    refine = replace(REFINE_FIT, mode="upright")
-    fit = stage.sweep_yaw({0: ("mug", handle_shown_fit)}, [hidden_handle_view], UP, refine)[0]
-    # measured: 50 degrees off, behind the body; the search's fit was 165 off
-    assert 20.0 < off_deg(handle_yaw_deg(fit.pose), 0.0) < 80.0
-    assert not stage._handle_in_view_unseen("mug", fit, hidden_handle_view)
 
 
 def test_without_the_contradiction_rule_the_handle_stays_in_view(
     hidden_handle_view, handle_shown_fit, monkeypatch
 ) -> None:
-    stage = ShapeStage(
-        {"mug": load_model("mug")}, naming=NamingConfig(face_hidden_handles_away=False)
-    )
+    stage = ShapeStage({"mug": load_model("mug")})
     monkeypatch.setattr(stage, "_handle_in_view_unseen", lambda *a: False)
     refine = replace(REFINE_FIT, mode="upright")
     assert stage.sweep_yaw({0: ("mug", handle_shown_fit)}, [hidden_handle_view], UP, refine) == {}

@@ -113,6 +113,13 @@ SWEEP_FIT = FitConfig(
 CONTRADICTED_LOSS_RATIO = 1.5
 
 
+def _body_centre(fit: ShapeFit, handle: np.ndarray) -> np.ndarray:
+    """The mean of a handled fit's points less its handle's (3,): on the body's axis."""
+    body = np.ones(len(fit.completed), bool)
+    body[handle] = False
+    return fit.completed[body].mean(axis=0)
+
+
 def _turned(fit: ShapeFit, up: np.ndarray, angle: float) -> ShapeFit:
     """``fit`` turned by ``angle`` about the up axis through its origin."""
     if angle == 0.0:
@@ -161,11 +168,6 @@ class NamingConfig:
     # (None: never). See ShapeStage._handleless_twin.
     handle_seen_min: float = 0.2
     handleless_ratio: float | None = 1.5
-    # a swept fit whose handle is behind the body with at most this share of it near the
-    # cloud is turned to face its handle straight away from the camera (False: never). See
-    # ShapeStage._face_hidden_handles_away.
-    face_hidden_handles_away: bool = True
-    handle_hidden_max: float = 0.02
 
 
 @dataclass
@@ -314,9 +316,8 @@ class ShapeStage:
         full refinement from there, kept if its objective beats the fit's. A yaw that turns an
         unseen handle towards the camera is contradicted by the frame: it is never the chosen
         yaw, and a fit there is refined from the best other one and replaced by it
-        (``_better_yaw``). A handle left hidden behind the body is then turned to point
-        straight away from the camera (``_face_hidden_handles_away``). ``fits``: object index
-        -> (category, fit); returns the fits that changed.
+        (``_better_yaw``). ``fits``: object index -> (category, fit); returns the fits that
+        changed.
 
         Why: the quick search picks the yaw on a few hundred points, of which a mug's handle is
         a tenth, and a refinement does not leave its basin. On rendered mug-on-tree frames
@@ -345,11 +346,11 @@ class ShapeStage:
             mine = short[n * k : (n + 1) * k]
             # yaws that put an unseen handle in view are out, unless every yaw does
             losses = np.array([f.loss for f in mine])
-            shown = np.array([self._handle_in_view_unseen(cat, f, objects[i]) for f in mine])
+            shown = np.array([self._handle_in_view_unseen(cat, f, objects[i], up) for f in mine])
             if not shown.all():
                 losses[shown] = np.inf
             best = int(np.argmin(losses))
-            if best != 0 or self._handle_in_view_unseen(cat, fit, objects[i]):
+            if best != 0 or self._handle_in_view_unseen(cat, fit, objects[i], up):
                 moved.append((i, cat, fit, mine[best]))
         kept: dict[int, ShapeFit] = {}
         if moved:
@@ -364,83 +365,42 @@ class ShapeStage:
             kept = {
                 i: new
                 for (i, cat, fit, _), new in zip(moved, again, strict=True)
-                if self._better_yaw(cat, new, fit, objects[i])
+                if self._better_yaw(cat, new, fit, objects[i], up)
             }
-        if self.naming.face_hidden_handles_away:
-            kept.update(self._face_hidden_handles_away(jobs, kept, objects, up))
         return kept
 
-    def _face_hidden_handles_away(
-        self,
-        jobs: list[tuple[int, str, ShapeFit]],
-        kept: dict[int, ShapeFit],
-        objects: list[ObjectCloud],
-        up: np.ndarray,
-    ) -> dict[int, ShapeFit]:
-        """Fits whose handle is behind the body and unseen (``handle_seen`` under
-        ``handle_hidden_max``) turned about the up axis through their origin until the handle
-        points straight away from the camera, and scored there without refining.
+    def _handle_bearing(self, category: str, fit: ShapeFit, up: np.ndarray) -> float | None:
+        """Where a handled category's fitted handle points about the up axis, from its body's
+        centre, against straight away from the camera (at the origin), in radians: 0 hidden
+        right behind the body, ±pi facing the camera; None for a category without a handle.
+        In the ground plane: a camera looking down sees a handle on its side of the body
+        whatever the handle's height."""
+        handle = self._handles.get(category)
+        if handle is None or len(handle) == 0:
+            return None
+        c = _body_centre(fit, handle)
+        towards = fit.completed[handle].mean(axis=0) - c
+        h, away = towards - (towards @ up) * up, c - (c @ up) * up  # (3,) each, ground plane
+        return float(np.arctan2(up @ np.cross(away, h), away @ h))
 
-        Why: every yaw that keeps the handle hidden explains the cloud about as well, and the
-        refinement settles at the edge of that cone, where the handle would just show; the
-        middle of the cone is the least wrong guess for a yaw the frame does not show."""
-        turned = []
-        for i, cat, fit in jobs:
-            fit = kept.get(i, fit)
-            handle = self._handles.get(cat)
-            if handle is None or len(handle) == 0:
-                continue
-            t = fit.pose[:3, 3]
-            towards = fit.completed[handle].mean(axis=0) - t
-            if towards @ t < 0.0:  # on the camera's side: in view
-                continue
-            if (
-                handle_seen(fit.completed, handle, objects[i].points)
-                > self.naming.handle_hidden_max
-            ):
-                continue
-            h, a = towards - (towards @ up) * up, t - (t @ up) * up  # both in the ground plane
-            angle = float(np.arctan2(up @ np.cross(h, a), h @ a))
-            turn = axis_angle(up, angle)
-            pose = fit.pose.copy()
-            pose[:3, :3] = turn @ fit.pose[:3, :3]
-            completed = (fit.completed - t) @ turn.T + t
-            turned.append(
-                (
-                    i,
-                    cat,
-                    replace(
-                        fit, pose=pose, completed=completed, vertices=completed[: len(fit.vertices)]
-                    ),
-                )
-            )
-        if not turned:
-            return {}
-        scored = fit_batch(  # no steps: the turned fits' objective and observed distance
-            [self.fitters[c] for _, c, _ in turned],
-            [objects[i].points for i, _, _ in turned],
-            up,
-            replace(self.naming.sweep_fit, mode="upright", coarse_steps=0, fine_steps=0),
-            [f for _, _, f in turned],
-        )
-        return {i: f for (i, _, _), f in zip(turned, scored, strict=True)}
-
-    def _handle_in_view_unseen(self, category: str, fit: ShapeFit, obj: ObjectCloud) -> bool:
+    def _handle_in_view_unseen(
+        self, category: str, fit: ShapeFit, obj: ObjectCloud, up: np.ndarray
+    ) -> bool:
         """Whether a handled category's fit puts its handle on the camera's side of the body
         (where it would be in view) with under ``handle_seen_min`` of it near the cloud: the
         frame contradicts that yaw. The free space cannot: a handle turned towards the camera
         projects inside the object's own mask. On the 30 rendered mug-on-tree frames of
         bench/placement.py (SYNTHETIC) 6 mugs were fitted so, 69-178 degrees off, 4 of them
         with the handle hidden behind the body."""
-        handle = self._handles.get(category)
-        if handle is None or len(handle) == 0:
+        bearing = self._handle_bearing(category, fit, up)
+        if bearing is None or abs(bearing) <= np.pi / 2:  # no handle, or one behind the body
             return False
-        towards = fit.completed[handle].mean(axis=0) - fit.pose[:3, 3]
-        if towards @ fit.pose[:3, 3] >= 0.0:  # behind the body (the camera at the origin)
-            return False
+        handle = self._handles[category]
         return handle_seen(fit.completed, handle, obj.points) < self.naming.handle_seen_min
 
-    def _better_yaw(self, category: str, new: ShapeFit, old: ShapeFit, obj: ObjectCloud) -> bool:
+    def _better_yaw(
+        self, category: str, new: ShapeFit, old: ShapeFit, obj: ObjectCloud, up: np.ndarray
+    ) -> bool:
         """The swept fit replaces the old one where its objective is lower, or where the old
         one's handle is in view but unseen, the new one's is not, and its objective is at most
         ``CONTRADICTED_LOSS_RATIO`` times the old one's: a fit several times worse is wrong
@@ -450,8 +410,8 @@ class ShapeStage:
             return True
         return (
             new.loss <= CONTRADICTED_LOSS_RATIO * old.loss
-            and self._handle_in_view_unseen(category, old, obj)
-            and not self._handle_in_view_unseen(category, new, obj)
+            and self._handle_in_view_unseen(category, old, obj, up)
+            and not self._handle_in_view_unseen(category, new, obj, up)
         )
 
     def shape_many(
