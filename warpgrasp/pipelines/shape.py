@@ -352,22 +352,21 @@ class ShapeStage:
             best = int(np.argmin(losses))
             if best != 0 or self._handle_in_view_unseen(cat, fit, objects[i], up):
                 moved.append((i, cat, fit, mine[best]))
-        kept: dict[int, ShapeFit] = {}
-        if moved:
-            again = fit_batch(
-                [self.fitters[c] for _, c, _, _ in moved],
-                [objects[i].points for i, _, _, _ in moved],
-                up,
-                refine,
-                [f for _, _, _, f in moved],
-                [objects[i].free_space for i, _, _, _ in moved],
-            )
-            kept = {
-                i: new
-                for (i, cat, fit, _), new in zip(moved, again, strict=True)
-                if self._better_yaw(cat, new, fit, objects[i], up)
-            }
-        return kept
+        if not moved:
+            return {}
+        again = fit_batch(
+            [self.fitters[c] for _, c, _, _ in moved],
+            [objects[i].points for i, _, _, _ in moved],
+            up,
+            refine,
+            [f for _, _, _, f in moved],
+            [objects[i].free_space for i, _, _, _ in moved],
+        )
+        return {
+            i: new
+            for (i, cat, fit, _), new in zip(moved, again, strict=True)
+            if self._better_yaw(cat, new, fit, objects[i], up)
+        }
 
     def _handle_bearing(self, category: str, fit: ShapeFit, up: np.ndarray) -> float | None:
         """Where a handled category's fitted handle points about the up axis, from its body's
