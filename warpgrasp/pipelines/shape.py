@@ -108,18 +108,6 @@ SWEEP_FIT = FitConfig(
 )
 
 
-# a swept fit that frees the handle from a contradicted yaw may cost this much more than the
-# old fit (ShapeStage._better_yaw)
-CONTRADICTED_LOSS_RATIO = 1.5
-
-
-def _body_centre(fit: ShapeFit, handle: np.ndarray) -> np.ndarray:
-    """The mean of a handled fit's points less its handle's (3,): on the body's axis."""
-    body = np.ones(len(fit.completed), bool)
-    body[handle] = False
-    return fit.completed[body].mean(axis=0)
-
-
 def _turned(fit: ShapeFit, up: np.ndarray, angle: float) -> ShapeFit:
     """``fit`` turned by ``angle`` about the up axis through its origin."""
     if angle == 0.0:
@@ -313,11 +301,8 @@ class ShapeStage:
         """The fits of yaw-asymmetric categories (``yaw_symmetry`` 1: a mug, its handle) tried
         from ``yaw_sweep`` yaws about the up axis through their origin: a short refinement
         (``sweep_fit``) from each, and where another yaw than the fit's own comes out lowest, a
-        full refinement from there, kept if its objective beats the fit's. A yaw that turns an
-        unseen handle towards the camera is contradicted by the frame: it is never the chosen
-        yaw, and a fit there is refined from the best other one and replaced by it
-        (``_better_yaw``). ``fits``: object index -> (category, fit); returns the fits that
-        changed.
+        full refinement from there, kept if its objective beats the fit's. ``fits``: object
+        index -> (category, fit); returns the fits that changed.
 
         Why: the quick search picks the yaw on a few hundred points, of which a mug's handle is
         a tenth, and a refinement does not leave its basin. On rendered mug-on-tree frames
@@ -344,13 +329,8 @@ class ShapeStage:
         moved = []  # (object, category, its fit, the short fit from the best other yaw)
         for n, (i, cat, fit) in enumerate(jobs):
             mine = short[n * k : (n + 1) * k]
-            # yaws that put an unseen handle in view are out, unless every yaw does
-            losses = np.array([f.loss for f in mine])
-            shown = np.array([self._handle_in_view_unseen(cat, f, objects[i], up) for f in mine])
-            if not shown.all():
-                losses[shown] = np.inf
-            best = int(np.argmin(losses))
-            if best != 0 or self._handle_in_view_unseen(cat, fit, objects[i], up):
+            best = int(np.argmin([f.loss for f in mine]))
+            if best != 0:
                 moved.append((i, cat, fit, mine[best]))
         if not moved:
             return {}
@@ -363,55 +343,8 @@ class ShapeStage:
             [objects[i].free_space for i, _, _, _ in moved],
         )
         return {
-            i: new
-            for (i, cat, fit, _), new in zip(moved, again, strict=True)
-            if self._better_yaw(cat, new, fit, objects[i], up)
+            i: new for (i, _, fit, _), new in zip(moved, again, strict=True) if new.loss < fit.loss
         }
-
-    def _handle_bearing(self, category: str, fit: ShapeFit, up: np.ndarray) -> float | None:
-        """Where a handled category's fitted handle points about the up axis, from its body's
-        centre, against straight away from the camera (at the origin), in radians: 0 hidden
-        right behind the body, ±pi facing the camera; None for a category without a handle.
-        In the ground plane: a camera looking down sees a handle on its side of the body
-        whatever the handle's height."""
-        handle = self._handles.get(category)
-        if handle is None or len(handle) == 0:
-            return None
-        c = _body_centre(fit, handle)
-        towards = fit.completed[handle].mean(axis=0) - c
-        h, away = towards - (towards @ up) * up, c - (c @ up) * up  # (3,) each, ground plane
-        return float(np.arctan2(up @ np.cross(away, h), away @ h))
-
-    def _handle_in_view_unseen(
-        self, category: str, fit: ShapeFit, obj: ObjectCloud, up: np.ndarray
-    ) -> bool:
-        """Whether a handled category's fit puts its handle on the camera's side of the body
-        (where it would be in view) with under ``handle_seen_min`` of it near the cloud: the
-        frame contradicts that yaw. The free space cannot: a handle turned towards the camera
-        projects inside the object's own mask. On the 30 rendered mug-on-tree frames of
-        bench/placement.py (SYNTHETIC) 6 mugs were fitted so, 69-178 degrees off, 4 of them
-        with the handle hidden behind the body."""
-        bearing = self._handle_bearing(category, fit, up)
-        if bearing is None or abs(bearing) <= np.pi / 2:  # no handle, or one behind the body
-            return False
-        handle = self._handles[category]
-        return handle_seen(fit.completed, handle, obj.points) < self.naming.handle_seen_min
-
-    def _better_yaw(
-        self, category: str, new: ShapeFit, old: ShapeFit, obj: ObjectCloud, up: np.ndarray
-    ) -> bool:
-        """The swept fit replaces the old one where its objective is lower, or where the old
-        one's handle is in view but unseen, the new one's is not, and its objective is at most
-        ``CONTRADICTED_LOSS_RATIO`` times the old one's: a fit several times worse is wrong
-        elsewhere (SYNTHETIC, 30 rendered mug-on-tree frames: the swaps that fixed the yaw
-        cost 1.01-1.1x, the one that lost the mug 4.1x, its chamfer 1.7 -> 3.7 mm)."""
-        if new.loss < old.loss:
-            return True
-        return (
-            new.loss <= CONTRADICTED_LOSS_RATIO * old.loss
-            and self._handle_in_view_unseen(category, old, obj, up)
-            and not self._handle_in_view_unseen(category, new, obj, up)
-        )
 
     def shape_many(
         self,
