@@ -245,6 +245,7 @@ HOLE_SLAB_M = 0.02  # ... and this far along the rod from where they ring it
 CLEARANCE_M = 0.002  # room left around the rod
 SECTORS = 8  # the rod is inside a ring that has points in every one of these directions
 THREAD_REACH_M = 0.02
+RING_CELL_M = 0.002
 # of two shifts that leave the rod threaded, the one with more room wins, less 5% of the
 # extra shift (room is a clearance in metres; the term only breaks near-ties)
 SHIFT_COST = 0.05
@@ -287,18 +288,25 @@ def threading_offset(
     # ring is then judged only where there is room
     room = cKDTree(across(near)).query(grid)[0]  # (G,)
     roomy = np.flatnonzero(room >= rod.radius_m + CLEARANCE_M)
-    ring_rel = across(ring)[None, :, :] - grid[roomy, None, :]  # (G', R, 2)
-    within = np.square(ring_rel).sum(axis=2) < HOLE_NEAR_M**2
-    g, r = np.nonzero(within)
-    rel = ring_rel[g, r]
-    sector = (
-        np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * SECTORS).astype(int)
-        % SECTORS
-    )
-    seen = np.zeros((len(roomy), SECTORS), bool)
-    seen[g, sector] = True
+    # the ring's points one per RING_CELL_M square across the rod: whether a sector holds a
+    # point within reach does not need the fit's density (about 1,800 points ring a mug's
+    # handle and body; every roomy position against each of them was most of the time)
+    flat = across(ring)  # (R, 2)
+    cell = np.floor(flat / RING_CELL_M).astype(np.int64)
+    flat = flat[np.unique(cell[:, 0] * 100_003 + cell[:, 1], return_index=True)[1]]  # (R', 2)
+    dx = (flat[None, :, 0] - grid[roomy, None, 0]).astype(np.float32)  # (G', R')
+    dy = (flat[None, :, 1] - grid[roomy, None, 1]).astype(np.float32)
+    within = dx * dx + dy * dy < HOLE_NEAR_M**2
+    # the octant of each direction (eight 45-degree sectors) by signs and which of |dx|, |dy|
+    # is larger, as a bit per sector: a position is ringed where its bits cover all eight
+    steep = np.abs(dy) > np.abs(dx)
+    octant = (dy >= 0).astype(np.uint8) * 4 + np.where(
+        dy >= 0, (dx < 0) * 2 + (steep == (dx >= 0)), (dx >= 0) * 2 + (steep == (dx < 0))
+    ).astype(np.uint8)
+    bits = np.where(within, np.left_shift(np.uint8(1), octant), np.uint8(0))
+    ringed = np.bitwise_or.reduce(bits, axis=1) == 0xFF  # (G',)
     ok = np.zeros(len(grid), bool)
-    ok[roomy] = seen.all(axis=1)  # a child point within reach in every direction: ringed
+    ok[roomy] = ringed  # a child point within reach in every direction
     if not ok.any():
         return np.zeros(3)
     # the most room, not the least shift: the fitted handle is a few millimetres off the real
