@@ -6,8 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial import cKDTree
 
-from warpgrasp.models.placing.contact import TOLERANCE_M, Contact, Surface
+from warpgrasp.models.placing.contact import (
+    NEAR_SURFACE_M,
+    TOLERANCE_M,
+    Contact,
+    Surface,
+    _NearCells,
+)
 from warpgrasp.models.placing.demonstration import (
     PlaceDemonstration,
     PlaceDemonstrationError,
@@ -278,3 +287,33 @@ def test_a_child_demonstrated_on_the_parents_axis_goes_onto_the_new_parents_axis
         aside, bowl.instance_points(zb), np.eye(4), mug.instance_points(zm), np.eye(4), True
     )
     assert 0.015 < np.linalg.norm(pred.pose[:2, 3]) < 0.025
+
+
+def test_surface_samples_are_trimeshs_draw_on_the_warped_mesh():
+    """Surface.from_mesh samples on the arrays as trimesh.sample.sample_surface does (the same
+    seed gives the same points), with each point's face normal."""
+    mesh = trimesh.Trimesh(*load_model("mug").instance_mesh(), process=False)
+    ours = Surface.from_mesh(mesh.vertices, mesh.faces, 3000, seed=7)
+    points, face = trimesh.sample.sample_surface(mesh, 3000, seed=7)
+    np.testing.assert_allclose(ours.points, points, atol=1e-12)
+    np.testing.assert_allclose(ours.normals, mesh.face_normals[face], atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(0.001, 0.2),  # the surface's size, metres
+)
+def test_the_near_cells_never_drop_a_point_within_reach_of_the_surface(seed, size):
+    """The first cut of the depth test keeps every point within NEAR_SURFACE_M of a surface
+    point (the depths are then exact), and drops points far off."""
+    rng = np.random.default_rng(seed)
+    surface = rng.normal(size=(300, 3)) * size
+    probes = (
+        surface[rng.integers(0, 300, 2000)] + rng.uniform(-1, 1, (2000, 3)) * 4 * NEAR_SURFACE_M
+    )
+    nearest = cKDTree(surface).query(probes)[0]
+    kept = np.zeros(len(probes), bool)
+    kept[_NearCells(surface)(probes)] = True
+    assert kept[nearest <= NEAR_SURFACE_M].all()
+    assert not kept[nearest > 2 * np.sqrt(3) * NEAR_SURFACE_M].any()  # at most a cell's reach

@@ -13,10 +13,14 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = 
         raise ValueError(
             f"kabsch needs two (N>=3, 3) arrays of equal shape, got {src.shape} and {dst.shape}"
         )
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    cs, cd = w @ src, w @ dst
-    h = (src - cs).T @ ((dst - cd) * w[:, None])  # (3, 3)
+    if weights is None:  # the common case, without the weights' arithmetic (ICP calls it often)
+        cs, cd = src.mean(axis=0), dst.mean(axis=0)
+        h = (src - cs).T @ (dst - cd)  # (3, 3); the scale does not change the rotation
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        w = w / w.sum()
+        cs, cd = w @ src, w @ dst
+        h = (src - cs).T @ ((dst - cd) * w[:, None])  # (3, 3)
     u, _, vt = np.linalg.svd(h)
     d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
     r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T

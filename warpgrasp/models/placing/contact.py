@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 TOLERANCE_M = 0.001  # depth below this is contact, not interpenetration
@@ -36,10 +36,25 @@ class Surface:
         cls, vertices: np.ndarray, faces: np.ndarray, count: int = POINTS, seed: int = 0
     ) -> Surface:
         """``count`` points sampled evenly on a mesh, each with its face's normal (a fitted
-        instance's warped mesh: the normals follow the warp)."""
-        mesh = trimesh.Trimesh(vertices, faces, process=False)
-        points, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
-        return cls(np.asarray(points), np.asarray(mesh.face_normals[face]))
+        instance's warped mesh: the normals follow the warp).
+
+        The same draw as ``trimesh.sample.sample_surface(mesh, count, seed=seed)`` (faces by
+        area, then a point in each by two uniforms, folded into the triangle), done here on
+        the arrays: building a Trimesh and its caches for it was 1 ms of the 2.7 a placement's
+        sampling took (measured; the points and normals agree to 1e-16)."""
+        tri = np.asarray(vertices, np.float64)[np.asarray(faces)]  # (F, 3, 3)
+        edges = tri[:, 1:] - tri[:, :1]  # (F, 2, 3)
+        cross = np.cross(edges[:, 0], edges[:, 1])  # (F, 3)
+        area = np.linalg.norm(cross, axis=1)  # (F,) twice the area: only ratios matter
+        rng = np.random.default_rng(seed)
+        cumulative = np.cumsum(area)
+        face = np.searchsorted(cumulative, rng.random(count) * cumulative[-1])  # (count,)
+        uv = rng.random((count, 2, 1))
+        outside = uv.sum(axis=1).ravel() > 1.0
+        uv[outside] = 1.0 - uv[outside]  # the far half of the square folded onto the triangle
+        points = tri[face, 0] + (uv * edges[face]).sum(axis=1)
+        normals = cross[face] / np.maximum(area[face], 1e-300)[:, None]
+        return cls(points, normals)
 
     def thinned(self, count: int = POINTS) -> Surface:
         if len(self.points) <= count:
@@ -48,7 +63,35 @@ class Surface:
         return Surface(self.points[pick], self.normals[pick])
 
 
-def _depths(points: np.ndarray, surface: Surface, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+class _NearCells:
+    """Which points (P, 3) may lie within NEAR_SURFACE_M of a surface's points: the cells of
+    that size the surface occupies, and their neighbours. Exact as a first cut (a point that
+    near is at most one cell away from the cell of its nearest surface point along each axis)
+    and a lookup per point, where the tree's bounded query it spares cost 0.5 us a point:
+    the points of a placement near the other object are a few percent of them."""
+
+    def __init__(self, points: np.ndarray):
+        self.low = points.min(0)
+        cells = self._cells(points)
+        occupied = np.zeros(tuple(cells.max(0) + 3), bool)
+        occupied[tuple(cells.T)] = True
+        self.mask = ndimage.binary_dilation(occupied, np.ones((3, 3, 3), bool)).ravel()
+        self.shape = occupied.shape
+
+    def _cells(self, points: np.ndarray) -> np.ndarray:
+        # two cells of margin below (the dilation's, and a border that stays empty, onto which
+        # points outside the grid are clipped: a lookup with no bounds test), and above
+        return np.floor((points - self.low) / NEAR_SURFACE_M).astype(np.int64) + 2
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """Indices of the points that may be near (the rest are not)."""
+        cells = np.clip(self._cells(points), 0, np.array(self.shape) - 1)  # (P, 3)
+        return np.flatnonzero(self.mask[np.ravel_multi_index(cells.T, self.shape)])
+
+
+def _depths(
+    points: np.ndarray, surface: Surface, tree: cKDTree, cells: _NearCells
+) -> tuple[np.ndarray, np.ndarray]:
     """Signed distance of points (P, 3) to a surface (negative inside) and the normals there.
 
     Inside where the point lies behind the tangent plane of every one of its K nearest surface
@@ -57,11 +100,11 @@ def _depths(points: np.ndarray, surface: Surface, tree: cKDTree) -> tuple[np.nda
     the samples' spacing (a 1.5 mm tray floor) the far side's samples are about as near as the
     near side's. The depth is the nearest of those planes. Conservative where faces meet in a
     concave edge (a handle on a body): an overlap there may be missed. Points farther than
-    NEAR_SURFACE_M from the surface count as outside (distance inf, normal zero)."""
+    NEAR_SURFACE_M from the surface count as outside (distance inf, normal zero); ``cells``:
+    the surface's, for the first cut."""
     signed = np.full(len(points), np.inf)
     out_normals = np.zeros_like(points)
-    lo, hi = surface.points.min(0) - NEAR_SURFACE_M, surface.points.max(0) + NEAR_SURFACE_M
-    near = np.flatnonzero(((points >= lo) & (points <= hi)).all(axis=1))  # the rest is outside
+    near = cells(points)
     # ... and of those, only the points within NEAR_SURFACE_M of the surface are judged: one
     # bounded nearest-point query finds them (a placement's contact is a few percent of the
     # points; K neighbours of every point in the box were most of the refinement's time)
@@ -90,22 +133,38 @@ class Contact:
 
     def __init__(self, child: Surface, parent: Surface):
         self.child, self.parent = child.thinned(), parent.thinned()
+        # unbalanced and not compacted: built in half the time (0.8 against 1.6 ms for 6,000
+        # points, measured), queried as fast, the same answers
         self._child_tree, self._parent_tree = (
-            cKDTree(self.child.points),
-            cKDTree(self.parent.points),
+            cKDTree(s.points, balanced_tree=False, compact_nodes=False)
+            for s in (self.child, self.parent)
         )
+        self._child_cells, self._parent_cells = (
+            _NearCells(self.child.points),
+            _NearCells(self.parent.points),
+        )
+        self._penetration: dict[bytes, float] = {}  # by offset: a search asks some twice
 
     def depths(self, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances of the moved child's points in the parent (C,) and of the parent's
         points in the moved child (P,), with the normals there (C, 3), (P, 3)."""
-        d1, n1 = _depths(self.child.points + offset, self.parent, self._parent_tree)
-        d2, n2 = _depths(self.parent.points - offset, self.child, self._child_tree)
+        d1, n1 = _depths(
+            self.child.points + offset, self.parent, self._parent_tree, self._parent_cells
+        )
+        d2, n2 = _depths(
+            self.parent.points - offset, self.child, self._child_tree, self._child_cells
+        )
         return d1, n1, d2, n2
 
     def penetration_m(self, offset: np.ndarray | None = None) -> float:
         """The deepest interpenetration at ``offset`` (3,), metres; 0 where they only touch."""
-        d1, _, d2, _ = self.depths(np.zeros(3) if offset is None else np.asarray(offset, float))
-        return float(max(0.0, -min(d1.min(), d2.min())))
+        offset = np.zeros(3) if offset is None else np.asarray(offset, np.float64)
+        key = offset.tobytes()
+        if key not in self._penetration:
+            d1, _, d2, _ = self.depths(offset)
+            deepest = min(d1.min(initial=np.inf), d2.min(initial=np.inf))
+            self._penetration[key] = float(max(0.0, -deepest))
+        return self._penetration[key]
 
     def separate(
         self, iterations: int = 4, along: np.ndarray | None = None, longest_m: float = 0.02

@@ -30,12 +30,14 @@ def align_region(
     # a rigid fit needs few points, and ICP's time is their count: every 4th point is enough
     # to find the region, and at most REGION_POINTS of it are moved
     candidates = completed[::4]
-    d, _ = cKDTree(contact).query(candidates, distance_upper_bound=REGION_M)
+    d, _ = cKDTree(contact, balanced_tree=False, compact_nodes=False).query(
+        candidates, distance_upper_bound=REGION_M
+    )
     region = candidates[np.isfinite(d)]  # (R, 3)
     if len(region) > REGION_POINTS:
         region = region[np.linspace(0, len(region) - 1, REGION_POINTS).astype(int)]
     # only what could have been seen: observed points near the region
-    tree = cKDTree(observed)
+    tree = cKDTree(observed, balanced_tree=False, compact_nodes=False)  # built in half the time
     total = np.eye(4)
     moved = region
     for _ in range(iterations):
