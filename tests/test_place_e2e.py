@@ -19,6 +19,7 @@ import pytest
 
 from warpgrasp.clients import Client, WarpgraspError
 from warpgrasp.frames import encode_png
+from warpgrasp.models.placing.predict import RELEASE_CLEARANCE_M
 from warpgrasp.pipelines.place_demonstrations import SELF_ERROR_WARN_MM
 from warpgrasp.synthetic import tabletop_scene
 
@@ -39,8 +40,10 @@ def _check_on_the_rim(scene, result) -> None:
     bowl = result.child.mesh_trimesh()
     bowl.apply_transform(scene.camera_pose @ result.motion.as_array())  # where it goes, world
     # measured on seeds 0-3: 7-20 mm off the mug's axis, its bottom 1-4 mm inside the rim
+    # where it rests (let go RELEASE_CLEARANCE_M above that: 10.1 mm above the rim on seed 2)
     assert np.linalg.norm(bowl.bounds.mean(0)[:2] - mug.mesh.bounds.mean(0)[:2]) < 0.04
-    assert -0.012 < bowl.bounds[0, 2] - mug.mesh.bounds[1, 2] < 0.01
+    gap = bowl.bounds[0, 2] - mug.mesh.bounds[1, 2] - RELEASE_CLEARANCE_M
+    assert -0.012 < gap < 0.01
 
 
 def test_place_a_bowl_on_a_mug_through_the_server(bowl_and_mug):

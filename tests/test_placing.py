@@ -317,3 +317,37 @@ def test_the_near_cells_never_drop_a_point_within_reach_of_the_surface(seed, siz
     kept[_NearCells(surface)(probes)] = True
     assert kept[nearest <= NEAR_SURFACE_M].all()
     assert not kept[nearest > 2 * np.sqrt(3) * NEAR_SURFACE_M].any()  # at most a cell's reach
+
+
+def test_a_bowl_put_on_a_mugs_axis_is_let_go_a_clearance_above_the_rim():
+    """The refinement lifts a child on the parent's axis out of the overlap and then by
+    RELEASE_CLEARANCE_M more (the fits are millimetres off where they touch): the fitted bowl
+    then falls that far, to within a millimetre, before it touches the fitted mug."""
+    from types import SimpleNamespace
+
+    from warpgrasp.models.placing.predict import RELEASE_CLEARANCE_M, predict_placement
+
+    def canonical(category: str, pose: np.ndarray) -> SimpleNamespace:
+        model = load_model(category)
+        verts, faces = model.instance_mesh()
+        moved = lambda p: p @ pose[:3, :3].T + pose[:3, 3]  # noqa: E731
+        return SimpleNamespace(
+            pose=pose, mode="upright", completed=moved(model.instance_points()),
+            vertices=moved(verts), faces=faces,
+        )  # fmt: skip
+
+    demo = next(d for d in load_bundled_placements() if d.name == "bowl_on_mug")
+    bowl = canonical("bowl", _pose(axis_angle([0, 0, 1], 1.0), [0.3, 0.1, 0.04]))
+    mug = canonical("mug", _pose(axis_angle([0, 0, 1], 2.0), [-0.1, 0.05, 0.05]))
+    refined = predict_placement(demo, bowl, mug)
+    transfer = predict_placement(demo, bowl, mug, refine=False)
+    lift = refined.pose[:3, 3] - transfer.pose[:3, 3]
+    assert np.linalg.norm(lift[:2]) < 1e-9 and lift[2] >= RELEASE_CLEARANCE_M - 1e-9
+    assert refined.penetration_m == 0.0
+    verts = bowl.vertices @ refined.motion[:3, :3].T + refined.motion[:3, 3]
+    contact = Contact(
+        Surface.from_mesh(verts, bowl.faces, 20000),
+        Surface.from_mesh(mug.vertices, mug.faces, 20000),
+    )
+    fall = contact.travel_until_contact(np.array([0.0, 0.0, -1.0]), step_m=0.002)
+    assert abs(fall - RELEASE_CLEARANCE_M) < 0.001

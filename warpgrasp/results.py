@@ -268,6 +268,9 @@ class PlaceResult(BaseModel):
     no_grasp_reason: str | None = None
     score: float = Field(description="how sure: the fits' scores and the transfer's residual")
     residual_m: float = Field(description="RMS of the transfer's Kabsch fit")
-    refined_m: float = Field(description="how far the refinement moved the child")
+    refined_m: float = Field(
+        description="how far the refinement moved the child (a child put on the parent's"
+        " axis is let go 1 cm above where the fitted shapes touch)"
+    )
     penetration_m: float = Field(description="deepest overlap of the fitted shapes at the target")
     timings_ms: dict[str, float] = Field(default_factory=dict)

@@ -1,6 +1,7 @@
 """A placement from two fitted objects: the demonstration's transfer (interaction warping),
 then the smallest translation that takes the child out of the parent where the warped shapes
-overlap (the original stops after the transfer).
+overlap (the original stops after the transfer); a child put on the parent's axis (a bowl on
+a mug, a bottle in a box) is then let go RELEASE_CLEARANCE_M above that contact.
 
 Where the demonstration hangs the child on a rod (a mug on a tree's branch) and the rod is seen
 in the parent's cloud, the contact is carried to the seen rod instead of the fitted parent,
@@ -28,6 +29,15 @@ REFINE_POINTS = 6000  # surface points per object for the refinement (about 3 mm
 # the overlap is not kept (the two fits disagree more than a nudge can mend; the transfer stands
 # and its overlap is reported)
 REFINE_MAX_M = 0.02
+# A child put on the parent's axis is let go this far above where its fitted shape clears the
+# parent's: the fits are off by millimetres where they touch (a bowl's underside is hidden
+# from a camera above it), and a bowl released just clear of its fitted mug went 3-5 mm into
+# the real one and was thrown off by the overlap (8 of 30 rendered procedural frames, bench/
+# placement.py, SYNTHETIC). Placed of 30 rendered bowl-on-mug frames, procedural mugs + REAL
+# mug meshes, by this clearance: 0 mm 22 + 26, 3 mm 28 + 25, 5 mm 29 + 25, 8 mm 28 + 29,
+# 10 mm 29 + 30, 15 mm 28 + 29 (bottles in boxes 26 of 30 at 0, 5 and 10 mm). From clean
+# clouds at 10 mm: bowls 100% upright and tilted (93 and 97% before), bottles 100% as before.
+RELEASE_CLEARANCE_M = 0.01
 
 
 @dataclass
@@ -146,6 +156,8 @@ def predict_placement(
         offset = contact.separate(along=pred.axis, longest_m=longest) if refine else np.zeros(3)
     if np.linalg.norm(offset) > REFINE_MAX_M:
         offset = np.zeros(3)
+    if refine and anchor is None and pred.axis is not None:  # let go above the contact
+        offset = offset + pred.axis / np.linalg.norm(pred.axis) * RELEASE_CLEARANCE_M
     shift = np.eye(4)
     shift[:3, 3] = offset
     return Placement(
