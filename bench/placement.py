@@ -307,7 +307,9 @@ hole was shut): figures before that date were measured in a simulation that fail
 right, and compare with these only roughly. Since the evening of 2026-12-21 a child touching
 the table at the end fails ("on the table"): before, a mug fallen against the tree's base or a
 bowl slid off the mug's rim and leaning on it counted as placed (on 30 rendered frames: 3 mugs,
-6 bowls).
+6 bowls). Since the afternoon of 2026-12-22 a child put on its parent's axis (bowl, bottle) is
+let go 1 cm above where the fitted shapes touch (bowls: 93 / 97% from clean clouds and 73%
+rendered before; REAL mugs 97 / 80% and 87%).
 
 {table(CLEAN_COLUMNS, rows) if rows else "(not run)"}
 
