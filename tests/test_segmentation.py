@@ -567,3 +567,25 @@ def test_a_convex_tip_of_its_bodys_hue_joins_it_and_one_of_another_hue_does_not(
     assert _tip_on_a_lying_toy((60, 90, 200)).max() == 2
     no_hue = replace(MergeConfig(), cap_hue_deg=0.0)
     assert _tip_on_a_lying_toy((240, 120, 40), no_hue).max() == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [4, 7])
+def test_an_open_boxs_near_and_far_walls_are_one_object(seed: int) -> None:
+    """Seen from above, an open box's near walls hide its floor, and the depth step along
+    their top cuts them from the far walls, which they meet at the corners only: one colour,
+    convex together, they are one object (MergeConfig.wall_border_px). Measured share of the
+    box's visible pixels in its best mask on these seeds: 0.77 and 0.62 (the floor, at table
+    height, stays with the table), 0.39 and 0.32 with the walls apart."""
+    from warpgrasp import synthetic
+
+    rng = np.random.default_rng([seed, 42])
+    objects = synthetic.place_objects(["open_box", "bottle"], rng, area=0.35)
+    centre = (objects[0].pose[:2, 3] + objects[1].pose[:2, 3]) / 2
+    camera = synthetic.orbit_camera(centre, 0.9, 50.0, rng.uniform(0, 2 * np.pi))
+    scene = synthetic.render(objects, synthetic.D435_640, camera, rng, method="raycast")
+    masks = segment_clutter(scene.frame).masks
+    box, bottle = scene.masks == 0, scene.masks == 1
+    assert max((m & box).sum() / box.sum() for m in masks) > 0.5
+    # ... and the bottle beside it is not taken in
+    assert all((m & bottle).sum() < 0.1 * bottle.sum() for m in masks if (m & box).sum() > 0)

@@ -75,6 +75,14 @@ class MergeConfig:
     face_border_fraction: float = 0.3
     face_rise_m: float = 0.01
     face_concavity_m: float = 0.01
+    # two standing regions of one colour that meet, however briefly, and are no more concave
+    # together than apart: the walls of one open box or bin, cut apart along the depth step
+    # where the near walls hide its floor and meet the far walls at the corners only (on
+    # rendered open boxes, SYNTHETIC: 14-71 px of border, 1-9% of the outline, chromaticity
+    # 0.001-0.005 apart, 0.1-0.9 mm more concave together; two objects side by side meet
+    # in a crease centimetres deep)
+    wall_border_px: int = 10  # at least this much border (640x480)
+    wall_concavity_m: float = 0.004
 
 
 def adjacency(labels: np.ndarray) -> dict[tuple[int, int], int]:
@@ -291,6 +299,32 @@ def _faces_of_one_object(
     )
 
 
+def _walls_of_one_container(
+    labels: np.ndarray,
+    color: np.ndarray,
+    part: int,
+    whole: int,
+    border: int,
+    chroma: dict[int, np.ndarray],
+    xy: dict[int, np.ndarray],
+    hs: dict[int, np.ndarray],
+    stands: np.ndarray,
+    px2: float,
+    config: MergeConfig,
+    core: np.ndarray,
+) -> bool:
+    """Are ``part`` and ``whole``, both standing on the table, the walls of one container
+    (see MergeConfig.wall_border_px): of one colour by the standing test, meeting along at
+    least wall_border_px, and convex together?"""
+    if border < config.wall_border_px * np.sqrt(px2):
+        return False
+    if stands[part] < config.min_base_px or stands[whole] < config.min_base_px:
+        return False
+    if not same_colour(labels, color, part, whole, chroma, True, config, core):
+        return False
+    return convex_gain_m(xy, hs, part, whole) <= config.wall_concavity_m
+
+
 def merge_parts(
     labels: np.ndarray,
     color: np.ndarray,
@@ -368,6 +402,10 @@ def merge_parts(
                     )
                     and convex_gain_m(xy, hs, part, whole) <= config.cap_concavity_m
                 )
+            ):
+                prio = 1.0 + border / 1e6
+            elif _walls_of_one_container(
+                labels, color, part, whole, border, chroma, xy, hs, stands, px2, config, core
             ):
                 prio = 1.0 + border / 1e6
             else:
