@@ -323,18 +323,9 @@ def test_a_bowl_put_on_a_mugs_axis_is_let_go_a_clearance_above_the_rim():
     """The refinement lifts a child on the parent's axis out of the overlap and then by
     RELEASE_CLEARANCE_M more (the fits are millimetres off where they touch): the fitted bowl
     then falls that far, to within a millimetre, before it touches the fitted mug."""
-    from types import SimpleNamespace
-
     from warpgrasp.models.placing.predict import RELEASE_CLEARANCE_M, predict_placement
 
-    def canonical(category: str, pose: np.ndarray) -> SimpleNamespace:
-        model = load_model(category)
-        verts, faces = model.instance_mesh()
-        moved = lambda p: p @ pose[:3, :3].T + pose[:3, 3]  # noqa: E731
-        return SimpleNamespace(
-            pose=pose, mode="upright", completed=moved(model.instance_points()),
-            vertices=moved(verts), faces=faces,
-        )  # fmt: skip
+    from .canonical_fits import canonical_fit as canonical
 
     demo = next(d for d in load_bundled_placements() if d.name == "bowl_on_mug")
     bowl = canonical("bowl", _pose(axis_angle([0, 0, 1], 1.0), [0.3, 0.1, 0.04]))

@@ -23,6 +23,8 @@ from warpgrasp.models.shape.rotations import align_vectors, axis_angle
 from warpgrasp.models.zoo import load_model
 from warpgrasp.models.zoo.place_demos import _hole, load_bundled_placements
 
+from .canonical_fits import canonical_fit
+
 UP = np.array([0.0, 0.0, 1.0])
 BRANCH_R = 0.0045
 
@@ -243,17 +245,6 @@ def test_a_demonstration_on_a_branch_is_carried_to_the_branch_seen():
     assert _on_seen_rod(demo, fit, None) is None
 
 
-def _canonical_fit(category: str, pose: np.ndarray) -> SimpleNamespace:
-    """A category's mean shape as a fit at ``pose`` (no warp: the fit of its own canonical)."""
-    model = load_model(category)
-    verts, faces = model.instance_mesh()
-    moved = lambda p: p @ pose[:3, :3].T + pose[:3, 3]  # noqa: E731
-    return SimpleNamespace(
-        pose=pose, mode="upright", completed=moved(model.instance_points()),
-        vertices=moved(verts), faces=faces,
-    )  # fmt: skip
-
-
 @pytest.mark.parametrize("rise_deg", [15.0, 40.0])
 def test_a_mug_is_hung_along_the_branch_seen_whatever_its_rise(rise_deg):
     """The bundled demonstration's branch rises 12 degrees, procedural ones 15-45: a mug kept
@@ -262,11 +253,11 @@ def test_a_mug_is_hung_along_the_branch_seen_whatever_its_rise(rise_deg):
     seen rod, its hole's axis lies along the branch and the branch passes through the hole."""
     demo = next(d for d in load_bundled_placements() if d.name == "mug_on_tree")
     tree = _tree([(0.22, 0.0, rise_deg), (0.17, 150.0, 25.0)])
-    parent = _canonical_fit("mug_tree", np.eye(4))
+    parent = canonical_fit("mug_tree", np.eye(4))
     child_pose = np.eye(4)
     child_pose[:3, :3] = axis_angle(UP, 2.0)
     child_pose[:3, 3] = [0.3, 0.1, 0.05]
-    child = _canonical_fit("mug", child_pose)
+    child = canonical_fit("mug", child_pose)
     placed = predict_placement(demo, child, parent, parent_observed=_cloud(tree, 20000))
     branch = Rod(np.array([0.0, 0.0, 0.22]), _direction(0.0, rise_deg), 0.1, BRANCH_R)
     hole_axis = placed.pose[:3, 1]  # the demonstration threads the mug's y axis on the branch
