@@ -107,7 +107,8 @@ def _depths(
     near = cells(points)
     # ... and of those, only the points within NEAR_SURFACE_M of the surface are judged: one
     # bounded nearest-point query finds them (a placement's contact is a few percent of the
-    # points; K neighbours of every point in the box were most of the refinement's time)
+    # points; K neighbours of every point near the surface's box were most of the
+    # refinement's time)
     first = tree.query(points[near], distance_upper_bound=NEAR_SURFACE_M)[0]
     near = near[np.isfinite(first)]
     if len(near) == 0:

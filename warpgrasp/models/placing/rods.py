@@ -243,7 +243,9 @@ def rod_move(
 HOLE_NEAR_M = 0.04  # the child's points this close to the rod's axis may ring it
 HOLE_SLAB_M = 0.02  # ... and this far along the rod from where they ring it
 CLEARANCE_M = 0.002  # room left around the rod
-SECTORS = 8  # the rod is inside a ring that has points in every one of these directions
+# the rod is inside a ring that has points in every one of these directions: the octants,
+# as threading_offset tests them (a bit per octant)
+SECTORS = 8
 THREAD_REACH_M = 0.02
 RING_CELL_M = 0.002
 # of two shifts that leave the rod threaded, the one with more room wins, less 5% of the
@@ -304,7 +306,7 @@ def threading_offset(
         dy >= 0, (dx < 0) * 2 + (steep == (dx >= 0)), (dx >= 0) * 2 + (steep == (dx < 0))
     ).astype(np.uint8)
     bits = np.where(within, np.left_shift(np.uint8(1), octant), np.uint8(0))
-    ringed = np.bitwise_or.reduce(bits, axis=1) == 0xFF  # (G',)
+    ringed = np.bitwise_or.reduce(bits, axis=1) == (1 << SECTORS) - 1  # (G',) all eight
     ok = np.zeros(len(grid), bool)
     ok[roomy] = ringed  # a child point within reach in every direction
     if not ok.any():
