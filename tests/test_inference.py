@@ -214,6 +214,25 @@ def test_partial_view_of_held_out_mug_is_completed(mug_model) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize(("category", "seed"), [("can", 0), ("can", 2), ("cup", 0), ("cup", 2)])
+def test_a_round_objects_unseen_depth_is_its_width(category: str, seed: int) -> None:
+    """A can or cup seen from one side: its far half is unseen, and a fit free to scale the
+    depth apart from the width made it an ellipse (here 3-5 mm short along the view; 1.3-8.6:1
+    on real frames). Round categories tie the two horizontal scales."""
+    model = load_model(category)
+    assert model.metadata["round_section"]
+    mesh = procedural.generate(category, procedural.HELD_OUT_SEED_START + seed)
+    rng = np.random.default_rng(seed)
+    cloud = procedural.partial_view(mesh, 2000, rng, view_dir=[0.0, 1.0, -0.35])
+    cloud += rng.normal(scale=0.001, size=cloud.shape)
+    fit = ShapeFitter(model, FitConfig(mode="upright")).fit(cloud, up=np.array([0.0, 0.0, 1.0]))
+    assert fit.scale[0] == fit.scale[1]
+    depth = np.ptp(fit.completed[:, 1])  # along the view's horizontal part
+    # measured 0-1 mm off tied, 3-5 mm with the scales free
+    assert abs(depth - mesh.extents[1]) < 0.0025
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["upright", "so3"])
 def test_refining_a_quick_fit_keeps_its_pose_and_improves_it(mug_model, mode: str) -> None:
     from warpgrasp.pipelines.shape import QUICK_FIT

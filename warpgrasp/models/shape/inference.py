@@ -348,6 +348,13 @@ class _ModelStack:
             "t": grad_x.sum(1),
             "scale": (grad_y * pts.shape).sum(1),
         }
+        start = 0
+        for c, count, _ in pts.groups:  # a round model's two horizontal scales move as one
+            axes = self.fitters[c].round_axes
+            if axes is not None:
+                g = grads["scale"][start : start + count]
+                g[:, list(axes)] = g[:, list(axes)].mean(1, keepdim=True)
+            start += count
         grad_rot = grad_x.transpose(1, 2) @ (pts.shape * scale[:, None, :])  # (S, 3, 3)
         grad_shape = grad_y * scale[:, None, :]
         grad_z = torch.zeros_like(p["z"])
@@ -441,6 +448,19 @@ def _objective(
     return out, grad
 
 
+def round_scale_axes(up_axis: np.ndarray) -> tuple[int, int] | None:
+    """The two canonical axes across a round model's up axis, whose scales a fit ties: a
+    yaw-symmetric shape (a can, a bowl) stretched along one of them is an ellipse the model
+    never learned, and one view cannot tell its depth from its width. None when the up axis is
+    not a canonical axis."""
+    up = np.abs(np.asarray(up_axis, float))
+    k = int(np.argmax(up))
+    if up[k] < 0.999 * np.linalg.norm(up):
+        return None
+    a, b = (i for i in range(3) if i != k)
+    return a, b
+
+
 class ShapeFitter:
     """Fits one category model to clouds. Holds the model's tensors so repeated fits are cheap."""
 
@@ -457,6 +477,10 @@ class ShapeFitter:
         )
         # measured, not assumed, so a user's model gets it too; upright starts rely on it
         self.yaw_order = yaw_symmetry(model)
+        # a round model's two horizontal scales are one (round_scale_axes), when its metadata
+        # says its category's real instances are round, not only its training shapes
+        round_ = self.yaw_order == 0 and bool(model.metadata.get("round_section", False))
+        self.round_axes = round_scale_axes(model.up_axis) if round_ else None
 
     # --- starts -----------------------------------------------------------------------------
     def _init_starts(
@@ -508,6 +532,9 @@ class ShapeFitter:
             params["z"][:] = 0.0
             params["z"][:, :lat] = _tensor(fit.latent) / self._std
             params["scale"][:] = _tensor(fit.scale)
+            if self.round_axes is not None:  # round: one horizontal scale (an older fit's mean)
+                axes = list(self.round_axes)
+                params["scale"][:, axes] = float(np.mean(fit.scale[axes]))
             params["t"][:] = _tensor(fit.pose[:3, 3] - centre)
             rot = _tensor(fit.pose[:3, :3])
             if "theta" in params:  # upright: the yaw of base^T R (the small tilt restarts at 0)

@@ -23,6 +23,12 @@ CANONICAL = {"mug_tree": "3"}
 # a mug tree among the candidates of every object cost a name on the annotated real frames
 # (22 -> 21 of 30 right) and time, and no real frame has one.
 NOT_NAMED_BY_DEFAULT = {"mug_tree"}
+# Categories whose real instances are round across their up axis, so that a fit keeps its two
+# horizontal scales equal (inference.round_scale_axes). Not bottles: real ones are often oval
+# (a mustard bottle's fit is 1.6:1; tied, both annotated ones lost their name). Measured on
+# the annotated real frames with these free: can fits 1.3-1.7:1 and a cup's 8.6:1, and an
+# 82-85 mm grasp across a 107 mm wipes canister, along the view where its depth was unseen.
+ROUND_SECTION = {"bowl", "can", "cup", "plate"}
 
 
 def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> None:
@@ -45,6 +51,7 @@ def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> No
         }
         model.metadata["learn_seconds"] = round(time.perf_counter() - t0, 1)
         model.metadata["named_by_default"] = category not in NOT_NAMED_BY_DEFAULT
+        model.metadata["round_section"] = category in ROUND_SECTION
         out = model.save(ZOO_DIR / f"{category}.npz")
         print(
             f"{category}: {out} ({out.stat().st_size / 1e6:.2f} MB, {time.perf_counter() - t0:.0f} s)"
@@ -52,8 +59,9 @@ def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> No
 
 
 def write_priors(categories: list[str]) -> None:
-    """Rewrite the size priors in the bundled models' metadata from procedural.SIZE_PRIORS,
-    leaving the learned arrays as they are (no relearning)."""
+    """Rewrite the size priors (procedural.SIZE_PRIORS) and round-section flags
+    (ROUND_SECTION) in the bundled models' metadata, leaving the learned arrays as they are (no
+    relearning)."""
     from . import load_model
 
     for category in categories:
@@ -61,6 +69,7 @@ def write_priors(categories: list[str]) -> None:
         model.metadata["size_prior_m"] = {
             k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
         }
+        model.metadata["round_section"] = category in ROUND_SECTION
         out = model.save(ZOO_DIR / f"{category}.npz")
         print(f"{category}: size prior {model.metadata['size_prior_m']} -> {out}")
 
@@ -100,7 +109,9 @@ def main() -> None:
     parser.add_argument("--meshes", type=int, default=procedural.TRAIN_SEEDS)
     parser.add_argument("--demos-only", action="store_true", help="rebuild the demonstrations only")
     parser.add_argument(
-        "--priors-only", action="store_true", help="rewrite the models' size priors only"
+        "--priors-only",
+        action="store_true",
+        help="rewrite the models' size priors and round-section flags only",
     )
     args = parser.parse_args()
     if args.priors_only:
