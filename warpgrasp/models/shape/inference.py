@@ -348,13 +348,6 @@ class _ModelStack:
             "t": grad_x.sum(1),
             "scale": (grad_y * pts.shape).sum(1),
         }
-        start = 0
-        for c, count, _ in pts.groups:  # a round model's two horizontal scales move as one
-            axes = self.fitters[c].round_axes
-            if axes is not None:
-                g = grads["scale"][start : start + count]
-                g[:, list(axes)] = g[:, list(axes)].mean(1, keepdim=True)
-            start += count
         grad_rot = grad_x.transpose(1, 2) @ (pts.shape * scale[:, None, :])  # (S, 3, 3)
         grad_shape = grad_y * scale[:, None, :]
         grad_z = torch.zeros_like(p["z"])
@@ -363,6 +356,9 @@ class _ModelStack:
             f = self.fitters[c]
             g = grad_shape[start : start + count].reshape(count, -1) @ basis  # (S_c, L)
             grad_z[start : start + count, : f.model.num_components] = g * f._std
+            if f._scale_tie is not None:  # a round model's two horizontal scales move as one
+                sg = grads["scale"][start : start + count]  # (S_c, 3), a view
+                sg.copy_(sg @ f._scale_tie)
             start += count
         grads["z"] = grad_z
         for k, g in grads.items():
@@ -481,6 +477,13 @@ class ShapeFitter:
         # says its category's real instances are round, not only its training shapes
         round_ = self.yaw_order == 0 and bool(model.metadata.get("round_section", False))
         self.round_axes = round_scale_axes(model.up_axis) if round_ else None
+        # ... as a (3, 3) map of the scale gradient that averages those two (one op a step)
+        self._scale_tie: torch.Tensor | None = None
+        if self.round_axes is not None:
+            tie = np.eye(3)
+            a, b = self.round_axes
+            tie[np.ix_([a, b], [a, b])] = 0.5
+            self._scale_tie = _tensor(tie)
 
     # --- starts -----------------------------------------------------------------------------
     def _init_starts(
