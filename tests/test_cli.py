@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from warpgrasp.models.shape import procedural
+from warpgrasp.models.shape.inference import FitConfig, ShapeFitter
+from warpgrasp.models.shape.learning import sample_surface
 from warpgrasp.models.zoo import load_model
 
 pytestmark = pytest.mark.e2e
@@ -108,12 +110,18 @@ def test_learn_writes_a_model_that_fit_can_use(tmp_path: Path) -> None:
         "3",
         "--centre",
         "none",
+        "--round",
     )
     assert out.returncode == 0, out.stderr
     assert "wrote" in out.stdout and (tmp_path / "can.npz").is_file()
     assert "warping canonical" in out.stderr  # the progress bar
     model = load_model(tmp_path / "can.npz")
     assert model.num_components == 3 and len(model.metadata["source_sha256"]) == 4
+    # --round: a fit keeps the can's two horizontal scales equal
+    assert model.metadata["round_section"]
+    cloud = sample_surface(procedural.generate("can", 9), 800, seed=0) * [1.3, 0.8, 1.0]
+    fit = ShapeFitter(model, FitConfig(mode="upright")).fit(cloud, up=np.array([0.0, 0.0, 1.0]))
+    assert fit.scale[0] == fit.scale[1]
     out = run("learn", str(tmp_path / "empty"), "--class", "x", "--out", str(tmp_path / "x.npz"))
     assert out.returncode == 2 and "not found" in out.stderr
 

@@ -115,6 +115,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
     finally:
         for bar in bars.values():
             bar.close()
+    model.metadata["round_section"] = bool(args.round)
     out = model.save(args.out)
     print(
         f"wrote {out}: {model.num_points} points ({model.num_vertices} vertices), "
@@ -791,6 +792,12 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--up", default="z", help="the meshes' up axis: x, y, z or X,Y,Z")
     le.add_argument("--centre", choices=["bbox", "none"], default="bbox")
     le.add_argument("--seed", type=int, default=0)
+    le.add_argument(
+        "--round",
+        action="store_true",
+        help="the class's real objects are round about their up axis (a can, a bowl): fits keep "
+        "the two horizontal scales equal (when the learned shapes are yaw-symmetric)",
+    )
     le.set_defaults(func=cmd_learn)
 
     d = sub.add_parser("demo", help="one-shot grasp demonstrations: add, list, rm")
