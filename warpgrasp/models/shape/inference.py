@@ -444,17 +444,19 @@ def _objective(
     return out, grad
 
 
-def round_scale_axes(up_axis: np.ndarray) -> tuple[int, int] | None:
-    """The two canonical axes across a round model's up axis, whose scales a fit ties: a
-    yaw-symmetric shape (a can, a bowl) stretched along one of them is an ellipse the model
-    never learned, and one view cannot tell its depth from its width. None when the up axis is
-    not a canonical axis."""
+def round_scale_tie(up_axis: np.ndarray) -> np.ndarray | None:
+    """The (3, 3) map that averages the scales of the two canonical axes across a round
+    model's up axis (identity on the up axis), by which a fit ties them: a yaw-symmetric shape
+    (a can, a bowl) stretched along one of them is an ellipse the model never learned, and one
+    view cannot tell its depth from its width. None when the up axis is not a canonical axis."""
     up = np.abs(np.asarray(up_axis, float))
     k = int(np.argmax(up))
     if up[k] < 0.999 * np.linalg.norm(up):
         return None
-    a, b = (i for i in range(3) if i != k)
-    return a, b
+    across = [i for i in range(3) if i != k]
+    tie = np.eye(3)
+    tie[np.ix_(across, across)] = 0.5
+    return tie
 
 
 class ShapeFitter:
@@ -473,17 +475,12 @@ class ShapeFitter:
         )
         # measured, not assumed, so a user's model gets it too; upright starts rely on it
         self.yaw_order = yaw_symmetry(model)
-        # a round model's two horizontal scales are one (round_scale_axes), when its metadata
-        # says its category's real instances are round, not only its training shapes
+        # a round model's two horizontal scales are one (round_scale_tie: a map of the scale
+        # gradient, one op a step), when its metadata says its category's real instances are
+        # round, not only its training shapes
         round_ = self.yaw_order == 0 and bool(model.metadata.get("round_section", False))
-        self.round_axes = round_scale_axes(model.up_axis) if round_ else None
-        # ... as a (3, 3) map of the scale gradient that averages those two (one op a step)
-        self._scale_tie: torch.Tensor | None = None
-        if self.round_axes is not None:
-            tie = np.eye(3)
-            a, b = self.round_axes
-            tie[np.ix_([a, b], [a, b])] = 0.5
-            self._scale_tie = _tensor(tie)
+        tie = round_scale_tie(model.up_axis) if round_ else None
+        self._scale_tie = None if tie is None else _tensor(tie)
 
     # --- starts -----------------------------------------------------------------------------
     def _init_starts(
@@ -534,10 +531,9 @@ class ShapeFitter:
             lat = len(fit.latent)
             params["z"][:] = 0.0
             params["z"][:, :lat] = _tensor(fit.latent) / self._std
-            params["scale"][:] = _tensor(fit.scale)
-            if self.round_axes is not None:  # round: one horizontal scale (an older fit's mean)
-                axes = list(self.round_axes)
-                params["scale"][:, axes] = float(np.mean(fit.scale[axes]))
+            scale = _tensor(fit.scale)
+            # round: one horizontal scale (the mean of an untied fit's two)
+            params["scale"][:] = scale if self._scale_tie is None else scale @ self._scale_tie
             params["t"][:] = _tensor(fit.pose[:3, 3] - centre)
             rot = _tensor(fit.pose[:3, :3])
             if "theta" in params:  # upright: the yaw of base^T R (the small tilt restarts at 0)

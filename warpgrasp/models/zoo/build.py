@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from ..shape import procedural
 from ..shape.learning import LearnConfig, learn_shape_model
+from ..shape.model import ShapeModel
 from . import ZOO_DIR
 
 # Categories whose canonical shape is chosen, not searched for: a mug tree with one branch
@@ -24,11 +25,21 @@ CANONICAL = {"mug_tree": "3"}
 # (22 -> 21 of 30 right) and time, and no real frame has one.
 NOT_NAMED_BY_DEFAULT = {"mug_tree"}
 # Categories whose real instances are round across their up axis, so that a fit keeps its two
-# horizontal scales equal (inference.round_scale_axes). Not bottles: real ones are often oval
+# horizontal scales equal (inference.round_scale_tie). Not bottles: real ones are often oval
 # (a mustard bottle's fit is 1.6:1; tied, both annotated ones lost their name). Measured on
 # the annotated real frames with these free: can fits 1.3-1.7:1 and a cup's 8.6:1, and an
 # 82-85 mm grasp across a 107 mm wipes canister, along the view where its depth was unseen.
 ROUND_SECTION = {"bowl", "can", "cup", "plate"}
+
+
+def _set_code_metadata(model: ShapeModel, category: str) -> None:
+    """The metadata this file's tables decide (size prior, named by default, round section),
+    written by a full build and by --priors-only alike."""
+    model.metadata["size_prior_m"] = {
+        k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
+    }
+    model.metadata["named_by_default"] = category not in NOT_NAMED_BY_DEFAULT
+    model.metadata["round_section"] = category in ROUND_SECTION
 
 
 def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> None:
@@ -46,12 +57,8 @@ def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> No
             config = LearnConfig(canonical=CANONICAL.get(category, LearnConfig().canonical))
             model = learn_shape_model(meshes, category, config, progress=progress)
         model.metadata["procedural_seeds"] = [0, num_meshes]
-        model.metadata["size_prior_m"] = {
-            k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
-        }
         model.metadata["learn_seconds"] = round(time.perf_counter() - t0, 1)
-        model.metadata["named_by_default"] = category not in NOT_NAMED_BY_DEFAULT
-        model.metadata["round_section"] = category in ROUND_SECTION
+        _set_code_metadata(model, category)
         out = model.save(ZOO_DIR / f"{category}.npz")
         print(
             f"{category}: {out} ({out.stat().st_size / 1e6:.2f} MB, {time.perf_counter() - t0:.0f} s)"
@@ -59,17 +66,13 @@ def build(categories: list[str], num_meshes: int = procedural.TRAIN_SEEDS) -> No
 
 
 def write_priors(categories: list[str]) -> None:
-    """Rewrite the size priors (procedural.SIZE_PRIORS) and round-section flags
-    (ROUND_SECTION) in the bundled models' metadata, leaving the learned arrays as they are (no
-    relearning)."""
+    """Rewrite the metadata of this file's tables (``_set_code_metadata``) in the bundled
+    models, leaving the learned arrays as they are (no relearning)."""
     from . import load_model
 
     for category in categories:
         model = load_model(category)
-        model.metadata["size_prior_m"] = {
-            k: list(v) for k, v in procedural.SIZE_PRIORS[category].items()
-        }
-        model.metadata["round_section"] = category in ROUND_SECTION
+        _set_code_metadata(model, category)
         out = model.save(ZOO_DIR / f"{category}.npz")
         print(f"{category}: size prior {model.metadata['size_prior_m']} -> {out}")
 
