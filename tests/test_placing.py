@@ -8,6 +8,7 @@ import pytest
 import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from warpgrasp.models.placing.contact import (
@@ -15,6 +16,7 @@ from warpgrasp.models.placing.contact import (
     TOLERANCE_M,
     Contact,
     Surface,
+    _dilated,
     _NearCells,
 )
 from warpgrasp.models.placing.demonstration import (
@@ -317,6 +319,36 @@ def test_the_near_cells_never_drop_a_point_within_reach_of_the_surface(seed, siz
     kept[_NearCells(surface)(probes)] = True
     assert kept[nearest <= NEAR_SURFACE_M].all()
     assert not kept[nearest > 2 * np.sqrt(3) * NEAR_SURFACE_M].any()  # at most a cell's reach
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.tuples(*[st.integers(1, 12)] * 3), st.floats(0.0, 0.6))
+def test_the_near_cells_dilation_is_scipys_with_the_cube(seed, shape, share):
+    grid = np.random.default_rng(seed).random(shape) < share
+    expected = ndimage.binary_dilation(grid, np.ones((3, 3, 3), bool))
+    np.testing.assert_array_equal(_dilated(grid), expected)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(0.0, 0.04),  # how deep the block starts in the slab, metres
+    st.floats(0.005, 0.04),  # the sweep's reach
+)
+def test_a_sweeps_depth_checks_on_the_points_in_its_reach_are_the_whole_surfaces(seed, sunk, reach):
+    """Along a sweep, only the points in reach of the other's box are judged: at every offset
+    up to the reach, the same penetration as both whole surfaces give."""
+    rng = np.random.default_rng(seed)
+    slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])
+    block = _box_surface([0.05, 0.08, 0.04], [*rng.uniform(-0.1, 0.1, 2), 0.03 - sunk])
+    contact = Contact(block, slab)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    start = rng.uniform(-0.005, 0.005, 3)
+    sweep = contact._in_reach(start, reach)
+    for d in rng.uniform(0.0, reach, 5):
+        offset = start + direction * d
+        assert contact._penetration_of(offset, *sweep) == contact.penetration_m(offset)
 
 
 def test_a_bowl_put_on_a_mugs_axis_is_let_go_a_clearance_above_the_rim():

@@ -14,7 +14,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 TOLERANCE_M = 0.001  # depth below this is contact, not interpenetration
@@ -75,7 +74,7 @@ class _NearCells:
         cells = self._cells(points)
         occupied = np.zeros(tuple(cells.max(0) + 3), bool)
         occupied[tuple(cells.T)] = True
-        self.mask = ndimage.binary_dilation(occupied, np.ones((3, 3, 3), bool)).ravel()
+        self.mask = _dilated(occupied).ravel()
         self.shape = occupied.shape
 
     def _cells(self, points: np.ndarray) -> np.ndarray:
@@ -87,6 +86,23 @@ class _NearCells:
         """Indices of the points that may be near (the rest are not)."""
         cells = np.clip(self._cells(points), 0, np.array(self.shape) - 1)  # (P, 3)
         return np.flatnonzero(self.mask[np.ravel_multi_index(cells.T, self.shape)])
+
+
+def _dilated(grid: np.ndarray) -> np.ndarray:
+    """``grid`` (X, Y, Z) bool dilated by its 26 neighbours, one axis at a time: the 3x3x3 cube
+    is three segments' sum, so three shifted ORs give scipy's ``binary_dilation`` with that
+    cube exactly, in a tenth of its time (0.38 against 4.27 ms on a box's 62x64x43 grid,
+    measured: the dilation was a fifth of a placement's refinement)."""
+    out = grid.copy()
+    for axis in range(3):
+        step = out.copy()
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        step[tuple(hi)] |= out[tuple(lo)]
+        step[tuple(lo)] |= out[tuple(hi)]
+        out = step
+    return out
 
 
 def _depths(
@@ -105,15 +121,17 @@ def _depths(
     signed = np.full(len(points), np.inf)
     out_normals = np.zeros_like(points)
     near = cells(points)
-    # ... and of those, only the points within NEAR_SURFACE_M of the surface are judged: one
-    # bounded nearest-point query finds them (a placement's contact is a few percent of the
-    # points; K neighbours of every point near the surface's box were most of the
-    # refinement's time)
-    first = tree.query(points[near], distance_upper_bound=NEAR_SURFACE_M)[0]
-    near = near[np.isfinite(first)]
+    # ... and of those, only the points within NEAR_SURFACE_M of the surface are judged. One
+    # query bounded at NEAR_SURFACE_M + EDGE_SLACK_M finds them and their voting neighbours
+    # at once: a neighbour past that bound could not vote for a point that near (the same
+    # answers as an unbounded query after a bounded one, in 83% of their time, measured)
+    bound = NEAR_SURFACE_M + EDGE_SLACK_M
+    dist, idx = tree.query(points[near], k=NEIGHBOURS, distance_upper_bound=bound)
+    keep = dist[:, 0] <= NEAR_SURFACE_M
+    near, dist = near[keep], dist[keep]  # (M,), (M, K); inf where fewer than K are in bound
+    idx = np.minimum(idx[keep], len(surface.points) - 1)  # those (index N) never vote
     if len(near) == 0:
         return signed, out_normals
-    dist, idx = tree.query(points[near], k=NEIGHBOURS)  # (M, K)
     normals = surface.normals[idx]  # (M, K, 3)
     dots = np.einsum("mkj,mkj->mk", points[near, None, :] - surface.points[idx], normals)
     voting = dist <= dist[:, :1] + EDGE_SLACK_M  # (M, K); the nearest always votes
@@ -162,10 +180,37 @@ class Contact:
         offset = np.zeros(3) if offset is None else np.asarray(offset, np.float64)
         key = offset.tobytes()
         if key not in self._penetration:
-            d1, _, d2, _ = self.depths(offset)
-            deepest = min(d1.min(initial=np.inf), d2.min(initial=np.inf))
-            self._penetration[key] = float(max(0.0, -deepest))
+            self._penetration[key] = self._penetration_of(offset, slice(None), slice(None))
         return self._penetration[key]
+
+    def _in_reach(self, offset: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """The child's points (at ``offset``) and the parent's that may come within
+        NEAR_SURFACE_M of the other's surface when the child moves at most ``reach`` from
+        ``offset``: those inside the other's bounding box grown by both. Only they can
+        interpenetrate anywhere along a sweep, so the sweep's many depth checks look at them
+        alone, exactly (a bowl's rim far out over its mug is never near it)."""
+        grow = NEAR_SURFACE_M + reach
+        child = self.child.points + offset
+        parent = self.parent.points
+        lo, hi = parent.min(0) - grow, parent.max(0) + grow
+        near_child = np.flatnonzero(((child >= lo) & (child <= hi)).all(axis=1))
+        lo, hi = child.min(0) - grow, child.max(0) + grow
+        near_parent = np.flatnonzero(((parent >= lo) & (parent <= hi)).all(axis=1))
+        return near_child, near_parent
+
+    def _penetration_of(
+        self, offset: np.ndarray, child: np.ndarray | slice, parent: np.ndarray | slice
+    ) -> float:
+        """``penetration_m(offset)`` judged on the child's points ``child`` and the parent's
+        ``parent`` (indices) alone."""
+        d1, _ = _depths(
+            self.child.points[child] + offset, self.parent, self._parent_tree, self._parent_cells
+        )
+        d2, _ = _depths(
+            self.parent.points[parent] - offset, self.child, self._child_tree, self._child_cells
+        )
+        deepest = min(d1.min(initial=np.inf), d2.min(initial=np.inf))
+        return float(max(0.0, -deepest))
 
     def separate(
         self, iterations: int = 4, along: np.ndarray | None = None, longest_m: float = 0.02
@@ -197,7 +242,11 @@ class Contact:
     def _clearing(self, offset: np.ndarray, direction: np.ndarray, longest: float) -> float:
         """The least distance along ``direction`` from ``offset`` that clears the overlap, to
         0.25 mm (``longest`` when none up to it does)."""
-        clear = lambda d: self.penetration_m(offset + direction * d) <= TOLERANCE_M  # noqa: E731
+        sweep = self._in_reach(offset, longest)
+
+        def clear(d: float) -> bool:
+            return self._penetration_of(offset + direction * d, *sweep) <= TOLERANCE_M
+
         if not clear(longest):
             return longest
         return _bisect(clear, 0.0, longest)[1]

@@ -30,6 +30,10 @@ def align_region(
     # a rigid fit needs few points, and ICP's time is their count: every 4th point is enough
     # to find the region, and at most REGION_POINTS of it are moved
     candidates = completed[::4]
+    # ... and of those only the ones in the contact's box grown by REGION_M can be that near:
+    # the tree's bounded query then sees a contact's share of them (exact: the same region)
+    lo, hi = contact.min(0) - REGION_M, contact.max(0) + REGION_M
+    candidates = candidates[((candidates >= lo) & (candidates <= hi)).all(axis=1)]
     d, _ = cKDTree(contact, balanced_tree=False, compact_nodes=False).query(
         candidates, distance_upper_bound=REGION_M
     )
