@@ -87,3 +87,51 @@ def test_a_category_every_yaw_maps_onto_itself_is_not_swept(stage, mug_view, mon
     can_fit = object()  # never read: a can is not swept
     assert stage.sweep_yaw({0: ("can", can_fit)}, [mug_view], UP, REFINE_FIT) == {}  # type: ignore[dict-item]
     assert calls == []
+
+
+@pytest.fixture(scope="module")
+def hidden_handle_view() -> tuple[ObjectCloud, np.ndarray]:
+    """A held-out mug (its handle along +x) standing on z = 0, seen from above at about 35
+    degrees from the far side, so its body hides its handle: the cloud in a frame with the
+    camera at its origin (as clouds are), and the way from the camera to the mug, level."""
+    mesh = procedural.generate("mug", procedural.HELD_OUT_SEED_START + 2)
+    mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
+    look = np.array([1.0, 0.4, -0.7])
+    pts = procedural.partial_view(mesh, 2000, np.random.default_rng(2), view_dir=look)
+    camera = mesh.bounds.mean(0) - look / np.linalg.norm(look) * (
+        0.6 + np.linalg.norm(mesh.extents)
+    )
+    away = mesh.bounds.mean(0) - camera
+    away[2] = 0.0
+    return ObjectCloud(pts - camera, np.zeros((4, 4), bool), (0, 0, 1, 1)), away
+
+
+def test_a_hidden_handle_is_turned_straight_away_from_the_camera(stage, hidden_handle_view) -> None:
+    """Wherever the fit left an unseen handle, it ends pointing away from the camera (the
+    middle of where it can hide), the body fitted as well as before."""
+    cloud, away = hidden_handle_view
+    away_deg = float(np.degrees(np.arctan2(away[1], away[0])))  # 22 degrees from the handle
+    refine = replace(REFINE_FIT, mode="upright")
+    fitter = stage.fitters["mug"]
+    first = fit_batch([fitter], [cloud.points], UP, replace(refine, coarse_steps=60), None)[0]
+    for turn in (-70.0, 70.0):  # fits with the handle elsewhere, none of it on the cloud
+        pose = first.pose.copy()
+        pose[:3, :3] = axis_angle(UP, np.radians(turn)) @ first.pose[:3, :3]
+        off = fit_batch([fitter], [cloud.points], UP, refine, [replace(first, pose=pose)])[0]
+        changed = stage.face_hidden_handles({0: ("mug", off)}, [cloud], UP, refine)
+        fit = changed[0] if changed else off
+        # measured: 1-3 degrees from the way away (the fits given 87 and 132 off), objective
+        # 0.90-1.05 times theirs
+        assert off_deg(handle_yaw_deg(fit.pose), away_deg) < 8.0, turn
+        assert fit.loss <= 1.1 * off.loss
+        plain = ShapeStage({"mug": fitter.model}, naming=NamingConfig(hidden_handle_ratio=None))
+        assert plain.face_hidden_handles({0: ("mug", off)}, [cloud], UP, refine) == {}
+
+
+def test_a_handle_in_view_is_left_where_it_was_fitted(stage, mug_view) -> None:
+    refine = replace(REFINE_FIT, mode="upright")
+    fit = fit_batch(
+        [stage.fitters["mug"]], [mug_view.points], UP, replace(refine, coarse_steps=60), None
+    )[0]
+    assert off_deg(handle_yaw_deg(fit.pose), YAW) < 8.0  # the premise: found in view
+    assert stage.face_hidden_handles({0: ("mug", fit)}, [mug_view], UP, refine) == {}

@@ -156,6 +156,11 @@ class NamingConfig:
     # (None: never). See ShapeStage._handleless_twin.
     handle_seen_min: float = 0.2
     handleless_ratio: float | None = 1.5
+    # a handle not in view (handle_seen under handle_seen_min) is turned to point straight
+    # away from the camera, the middle of where it can hide, and refined there; kept where
+    # its objective is at most this many times the fit's (None: left where the fit put it).
+    # See ShapeStage.face_hidden_handles.
+    hidden_handle_ratio: float | None = 1.1
 
 
 @dataclass
@@ -346,6 +351,57 @@ class ShapeStage:
             i: new for (i, _, fit, _), new in zip(moved, again, strict=True) if new.loss < fit.loss
         }
 
+    def face_hidden_handles(
+        self,
+        fits: dict[int, tuple[str, ShapeFit]],
+        objects: list[ObjectCloud],
+        up: np.ndarray,
+        refine: FitConfig,
+    ) -> dict[int, ShapeFit]:
+        """The fits of handled categories (a mug) whose handle is not in view, turned about
+        the up axis so that the handle points straight away from the camera (at the cloud
+        frame's origin) and refined from there; kept where the objective is at most
+        ``hidden_handle_ratio`` times the fit's. ``fits``: object index -> (category, fit);
+        returns the fits that changed.
+
+        Why: an unseen handle leaves the objective flat over the yaws that hide it, and the
+        fit's yaw there is noise; the middle of that range is the least wrong on average. On
+        rendered mug-on-tree frames (SYNTHETIC) the hidden handles were fitted 25-134 degrees
+        off, and a mug hung by a handle that far off falls."""
+        ratio = self.naming.hidden_handle_ratio
+        if ratio is None:
+            return {}
+        jobs = []  # (object, category, fit, the fit turned)
+        for i, (cat, fit) in fits.items():
+            handle = self._handles.get(cat)
+            if handle is None or len(handle) == 0:
+                continue
+            if handle_seen(fit.completed, handle, objects[i].points) >= self.naming.handle_seen_min:
+                continue
+            centre = fit.pose[:3, 3]
+            towards = fit.completed[handle].mean(axis=0) - centre  # the handle's way
+            away = centre  # from the camera at the origin
+            towards, away = towards - (towards @ up) * up, away - (away @ up) * up
+            if np.linalg.norm(towards) < 1e-6 or np.linalg.norm(away) < 1e-6:
+                continue
+            angle = np.arctan2(up @ np.cross(towards, away), towards @ away)
+            jobs.append((i, cat, fit, _turned(fit, up, float(angle))))
+        if not jobs:
+            return {}
+        again = fit_batch(
+            [self.fitters[c] for _, c, _, _ in jobs],
+            [objects[i].points for i, _, _, _ in jobs],
+            up,
+            refine,
+            [t for _, _, _, t in jobs],
+            [objects[i].free_space for i, _, _, _ in jobs],
+        )
+        return {
+            i: new
+            for (i, _, fit, _), new in zip(jobs, again, strict=True)
+            if new.loss <= ratio * fit.loss
+        }
+
     def shape_many(
         self,
         objects: list[ObjectCloud],
@@ -441,8 +497,10 @@ class ShapeStage:
                     for i, fit in self.sweep_yaw(fitted, objects, up, refine).items()
                 }
             )
+        named_as: dict[int, str] = {}  # the category each fitted object is named as
         for i, cat in named:
             result[i] = ShapedObject(objects[i], objects[i].label, full_fits[(i, cat)])
+            named_as[i] = cat
         for i in shortlisted:
             best = self._handleless_twin(i, chosen[i][1], objects[i], full_fits)
             best_m = full_fits[(i, best)].observed_chamfer_m
@@ -453,6 +511,13 @@ class ShapeStage:
                 result[i] = self._unknown(scored, "unknown", up)
             else:
                 result[i] = ShapedObject(scored, best, full_fits[(i, best)])
+                named_as[i] = best
+        if mode == "upright" and up is not None:
+            # once named (the handleless twin reads where the fit put the handle): an unseen
+            # handle turned to where it is likeliest
+            handled = {i: (c, full_fits[(i, c)]) for i, c in named_as.items() if c in self._handles}
+            for i, fit in self.face_hidden_handles(handled, objects, up, refine).items():
+                result[i] = replace(result[i], fit=fit)
         return [result[i] for i in range(len(objects))]
 
     def _handleless_twin(
