@@ -52,9 +52,9 @@ class ScriptedFits:
         return out
 
 
-# the naming's rules alone: the yaw sweep after it (which reads the fits' poses) is tested with
-# real fits in test_yaw_sweep.py
-NO_SWEEP = NamingConfig(yaw_sweep=1)
+# the naming's rules alone: the yaw sweep and the unseen handle's turn after it (which read the
+# fits' poses) are tested with real fits in test_yaw_sweep.py
+NO_SWEEP = NamingConfig(yaw_sweep=1, hidden_handle_ratio=None)
 
 
 @pytest.fixture(scope="module")

@@ -135,3 +135,17 @@ def test_a_handle_in_view_is_left_where_it_was_fitted(stage, mug_view) -> None:
     )[0]
     assert off_deg(handle_yaw_deg(fit.pose), YAW) < 8.0  # the premise: found in view
     assert stage.face_hidden_handles({0: ("mug", fit)}, [mug_view], UP, refine) == {}
+
+
+def test_a_fit_made_elsewhere_settles_its_yaw_as_the_shape_stage_does(
+    stage, hidden_handle_view
+) -> None:
+    """A demonstration's fit (a full search, outside shape_many) with its handle unseen ends
+    as the predictions' do: pointing away from the camera."""
+    cloud, away = hidden_handle_view
+    away_deg = float(np.degrees(np.arctan2(away[1], away[0])))
+    fit = stage.fitters["mug"].fit(cloud.points, UP)
+    settled = stage.settle_yaw("mug", fit, cloud, UP)
+    # measured: 2.2 degrees from the way away (the search's own fit 7.6)
+    assert off_deg(handle_yaw_deg(settled.pose), away_deg) < 5.0
+    assert stage.settle_yaw("can", fit, cloud, UP) is fit  # no handle, no sweep: as it was

@@ -162,6 +162,8 @@ def record_demonstration(
     # fitted as /predict fits it (with the frame's free space), so that the demonstration is
     # recorded on the shape the predictions will warp it from
     fit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode), obj.free_space)
+    if up is not None:  # its yaw settled as /predict settles it (a mug's handle)
+        fit = pipeline.shapes.settle_yaw(cat, fit, obj, up)
     g = known[gripper]
     demo = make_demonstration(name, cat, g, pose, fit.completed, fit.pose, fit.latent, fit.scale)
     # the paper's check of a demonstration: predict it back from a second, independent fit of
@@ -169,6 +171,8 @@ def record_demonstration(
     refit = fitter.fit(
         obj.points, up, replace(pipeline.shapes.fit_config, mode=mode, seed=1), obj.free_space
     )
+    if up is not None:
+        refit = pipeline.shapes.settle_yaw(cat, refit, obj, up, seed=1)
     back = transfer(demo, refit.completed, g)
     # None when the second fit cannot carry it at all (no finite figure to give; JSON has none)
     err = None if back is None else float(np.linalg.norm(back.pose[:3, 3] - pose[:3, 3]))

@@ -402,6 +402,18 @@ class ShapeStage:
             if new.loss <= ratio * fit.loss
         }
 
+    def settle_yaw(
+        self, category: str, fit: ShapeFit, obj: ObjectCloud, up: np.ndarray, seed: int = 0
+    ) -> ShapeFit:
+        """One upright fit's yaw as ``shape_many`` settles a named object's: the yaw sweep,
+        then an unseen handle turned away from the camera (for a fit made elsewhere, such as a
+        demonstration's, to be the shape the predictions see)."""
+        if fit.mode != "upright":
+            return fit
+        refine = replace(self.naming.refine_fit or self.fit_config, mode="upright", seed=seed)
+        fit = self.sweep_yaw({0: (category, fit)}, [obj], up, refine).get(0, fit)
+        return self.face_hidden_handles({0: (category, fit)}, [obj], up, refine).get(0, fit)
+
     def shape_many(
         self,
         objects: list[ObjectCloud],
