@@ -159,8 +159,10 @@ class NamingConfig:
     # a handle not in view (handle_seen under handle_seen_min) is turned to point straight
     # away from the camera, the middle of where it can hide, and refined there; kept where
     # its objective is at most this many times the fit's (None: left where the fit put it).
-    # See ShapeStage.face_hidden_handles.
-    hidden_handle_ratio: float | None = 1.1
+    # Rendered mug-on-tree frames, 30 (SYNTHETIC): placed 57% without, 67% at 1.1, 73% at
+    # 1.25 (the two it adds: turned fits 1.14 and 1.1-1.25 times theirs, the first fitted
+    # with its handle on the camera's side, unseen). See ShapeStage.face_hidden_handles.
+    hidden_handle_ratio: float | None = 1.25
 
 
 @dataclass
