@@ -158,7 +158,7 @@ class NamingConfig:
     handleless_ratio: float | None = 1.5
     # a handle not in view (handle_seen under handle_seen_min) is turned to point straight
     # away from the camera, the middle of where it can hide, and refined there; kept where
-    # its objective is at most this many times the fit's (None: left where the fit put it).
+    # its objective is under this many times the fit's (None: left where the fit put it).
     # Rendered mug-on-tree frames, 30 (SYNTHETIC): placed 57% without, 67% at 1.1, 73% at
     # 1.25 (the two it adds: turned fits 1.14 and 1.1-1.25 times theirs, the first fitted
     # with its handle on the camera's side, unseen). See ShapeStage.face_hidden_handles.
@@ -339,18 +339,32 @@ class ShapeStage:
             best = int(np.argmin([f.loss for f in mine]))
             if best != 0:
                 moved.append((i, cat, fit, mine[best]))
-        if not moved:
+        return self._refined_from(moved, objects, up, refine, 1.0)
+
+    def _refined_from(
+        self,
+        jobs: list[tuple[int, str, ShapeFit, ShapeFit]],
+        objects: list[ObjectCloud],
+        up: np.ndarray,
+        refine: FitConfig,
+        ratio: float,
+    ) -> dict[int, ShapeFit]:
+        """(object, category, its fit, a start) jobs refined from their starts, in one batch;
+        the refined fits whose objective is under ``ratio`` times their fit's, by object."""
+        if not jobs:
             return {}
         again = fit_batch(
-            [self.fitters[c] for _, c, _, _ in moved],
-            [objects[i].points for i, _, _, _ in moved],
+            [self.fitters[c] for _, c, _, _ in jobs],
+            [objects[i].points for i, _, _, _ in jobs],
             up,
             refine,
-            [f for _, _, _, f in moved],
-            [objects[i].free_space for i, _, _, _ in moved],
+            [start for _, _, _, start in jobs],
+            [objects[i].free_space for i, _, _, _ in jobs],
         )
         return {
-            i: new for (i, _, fit, _), new in zip(moved, again, strict=True) if new.loss < fit.loss
+            i: new
+            for (i, _, fit, _), new in zip(jobs, again, strict=True)
+            if new.loss < ratio * fit.loss
         }
 
     def face_hidden_handles(
@@ -362,7 +376,7 @@ class ShapeStage:
     ) -> dict[int, ShapeFit]:
         """The fits of handled categories (a mug) whose handle is not in view, turned about
         the up axis so that the handle points straight away from the camera (at the cloud
-        frame's origin) and refined from there; kept where the objective is at most
+        frame's origin) and refined from there; kept where the objective is under
         ``hidden_handle_ratio`` times the fit's. ``fits``: object index -> (category, fit);
         returns the fits that changed.
 
@@ -388,21 +402,7 @@ class ShapeStage:
                 continue
             angle = np.arctan2(up @ np.cross(towards, away), towards @ away)
             jobs.append((i, cat, fit, _turned(fit, up, float(angle))))
-        if not jobs:
-            return {}
-        again = fit_batch(
-            [self.fitters[c] for _, c, _, _ in jobs],
-            [objects[i].points for i, _, _, _ in jobs],
-            up,
-            refine,
-            [t for _, _, _, t in jobs],
-            [objects[i].free_space for i, _, _, _ in jobs],
-        )
-        return {
-            i: new
-            for (i, _, fit, _), new in zip(jobs, again, strict=True)
-            if new.loss <= ratio * fit.loss
-        }
+        return self._refined_from(jobs, objects, up, refine, ratio)
 
     def settle_yaw(
         self, category: str, fit: ShapeFit, obj: ObjectCloud, up: np.ndarray, seed: int = 0
