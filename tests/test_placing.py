@@ -351,6 +351,41 @@ def test_a_sweeps_depth_checks_on_the_points_in_its_reach_are_the_whole_surfaces
         assert contact._penetration_of(offset, *sweep) == contact.penetration_m(offset)
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(0.0, 0.04),  # how deep the block starts in the slab, metres
+    st.floats(0.005, 0.04),  # the contact's reach
+)
+def test_a_contact_kept_to_its_reach_judges_as_the_whole_surfaces(seed, sunk, reach):
+    """A contact built with ``reach_m`` keeps only the points that can meet within it: at
+    every offset up to the reach, the same penetration and the same lift as the whole surfaces
+    give; past it, an error that says so."""
+    rng = np.random.default_rng(seed)
+    slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])
+    block = _box_surface([0.05, 0.08, 0.04], [*rng.uniform(-0.1, 0.1, 2), 0.03 - sunk])
+    whole, kept = Contact(block, slab), Contact(block, slab, reach_m=reach)
+    assert len(kept.parent.points) < len(whole.parent.points)  # the slab's far part is gone
+    for _ in range(5):
+        offset = rng.normal(size=3)
+        offset *= rng.uniform(0.0, reach) / np.linalg.norm(offset)
+        assert kept.penetration_m(offset) == whole.penetration_m(offset)
+    up = np.array([0.0, 0.0, 1.0])
+    assert np.array_equal(
+        kept.separate(along=up, longest_m=reach), whole.separate(along=up, longest_m=reach)
+    )
+    with pytest.raises(ValueError, match="past this contact's reach"):
+        kept.penetration_m(np.array([0.0, 0.0, reach * 1.01 + 1e-6]))
+
+
+def test_a_child_already_clear_is_not_moved():
+    """Nothing to clear along the axis: no lift at all (the search would answer its first
+    quarter-millimetre step)."""
+    slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])
+    above = Contact(_box_surface([0.05, 0.05, 0.05], [0, 0, 0.04]), slab)
+    assert np.array_equal(above.separate(along=np.array([0.0, 0.0, 1.0])), np.zeros(3))
+
+
 def test_a_bowl_put_on_a_mugs_axis_is_let_go_a_clearance_above_the_rim():
     """The refinement lifts a child on the parent's axis out of the overlap and then by
     RELEASE_CLEARANCE_M more (the fits are millimetres off where they touch): the fitted bowl

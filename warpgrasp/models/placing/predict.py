@@ -38,6 +38,9 @@ REFINE_MAX_M = 0.02
 # 10 mm 29 + 30, 15 mm 28 + 29 (bottles in boxes 26 of 30 at 0, 5 and 10 mm). From clean
 # clouds at 10 mm: bowls 100% upright and tilted (93 and 97% before), bottles 100% as before.
 RELEASE_CLEARANCE_M = 0.01
+# the longest move the contact is asked about: a refinement up to REFINE_MAX_M (the lift's
+# search past it) and the release clearance on top
+CONTACT_REACH_M = 1.5 * REFINE_MAX_M + RELEASE_CLEARANCE_M
 
 
 @dataclass
@@ -145,6 +148,7 @@ def predict_placement(
     contact = Contact(
         Surface.from_mesh(_moved(child.vertices, motion), child.faces, REFINE_POINTS),
         Surface.from_mesh(parent.vertices, parent.faces, REFINE_POINTS),
+        reach_m=CONTACT_REACH_M,
     )
     if anchor is not None and refine:
         offset = threading_offset(_moved(child.completed, motion), anchor.rod)
