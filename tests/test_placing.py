@@ -386,6 +386,15 @@ def test_a_child_already_clear_is_not_moved():
     assert np.array_equal(above.separate(along=np.array([0.0, 0.0, 1.0])), np.zeros(3))
 
 
+def test_a_contact_of_objects_out_of_each_others_reach_is_empty_and_clear():
+    """Two objects farther apart than the reach keep no points, and nothing overlaps."""
+    block = _box_surface([0.05, 0.05, 0.05], [0, 0, 0])
+    far = Contact(block, _box_surface([0.05, 0.05, 0.05], [0.5, 0, 0]), reach_m=0.03)
+    assert len(far.child.points) == len(far.parent.points) == 0
+    assert far.penetration_m(np.array([0.0, 0.0, 0.02])) == 0.0
+    assert np.array_equal(far.separate(along=np.array([0.0, 0.0, 1.0])), np.zeros(3))
+
+
 def test_a_bowl_put_on_a_mugs_axis_is_let_go_a_clearance_above_the_rim():
     """The refinement lifts a child on the parent's axis out of the overlap and then by
     RELEASE_CLEARANCE_M more (the fits are millimetres off where they touch): the fitted bowl

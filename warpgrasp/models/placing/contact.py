@@ -86,6 +86,9 @@ class _NearCells:
     the points of a placement near the other object are a few percent of them."""
 
     def __init__(self, points: np.ndarray):
+        if len(points) == 0:  # nothing is near an empty surface
+            self.low, self.mask, self.shape = np.zeros(3), np.zeros(1, bool), (1, 1, 1)
+            return
         self.low = points.min(0)
         cells = self._cells(points)
         occupied = np.zeros(tuple(cells.max(0) + 3), bool)
@@ -176,12 +179,14 @@ class Contact:
     def __init__(self, child: Surface, parent: Surface, reach_m: float | None = None):
         child, parent = child.thinned(), parent.thinned()
         self.reach_m = reach_m
-        if reach_m is not None:
+        if reach_m is not None and len(child.points) and len(parent.points):
             grow = reach_m + NEAR_SURFACE_M + EDGE_SLACK_M
             child, parent = (
                 child.within(parent.points.min(0) - grow, parent.points.max(0) + grow),
                 parent.within(child.points.min(0) - grow, child.points.max(0) + grow),
             )
+        if len(child.points) == 0 or len(parent.points) == 0:  # too far apart to meet
+            child = parent = Surface(np.zeros((0, 3)), np.zeros((0, 3)))
         self.child, self.parent = child, parent
         # unbalanced and not compacted: built in half the time (0.8 against 1.6 ms for 6,000
         # points, measured), queried as fast, the same answers
@@ -232,6 +237,8 @@ class Contact:
         grow = NEAR_SURFACE_M + reach
         child = self.child.points + offset
         parent = self.parent.points
+        if len(child) == 0:  # too far apart to meet (and so both empty)
+            return np.zeros(0, np.intp), np.zeros(0, np.intp)
         lo, hi = parent.min(0) - grow, parent.max(0) + grow
         near_child = np.flatnonzero(((child >= lo) & (child <= hi)).all(axis=1))
         lo, hi = child.min(0) - grow, child.max(0) + grow
