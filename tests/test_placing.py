@@ -348,7 +348,8 @@ def test_a_sweeps_depth_checks_on_the_points_in_its_reach_are_the_whole_surfaces
     sweep = contact._in_reach(start, reach)
     for d in rng.uniform(0.0, reach, 5):
         offset = start + direction * d
-        assert contact._penetration_of(offset, *sweep) == contact.penetration_m(offset)
+        whole = contact._penetration_of(offset, slice(None), slice(None))
+        assert contact._penetration_of(offset, *sweep) == whole == contact.penetration_m(offset)
 
 
 @settings(max_examples=30, deadline=None)

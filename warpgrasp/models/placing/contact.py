@@ -225,7 +225,8 @@ class Contact:
         self._within_reach(offset)
         key = offset.tobytes()
         if key not in self._penetration:
-            self._penetration[key] = self._penetration_of(offset, slice(None), slice(None))
+            # judged on the points in reach of the other's box alone: the same answer
+            self._penetration[key] = self._penetration_of(offset, *self._in_reach(offset, 0.0))
         return self._penetration[key]
 
     def _in_reach(self, offset: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
