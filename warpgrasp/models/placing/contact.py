@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..boxes import bounds, inside
+
 TOLERANCE_M = 0.001  # depth below this is contact, not interpenetration
 NEAR_SURFACE_M = 0.005  # depth is read only this close to the other's surface (walls are 2-8 mm)
 NEIGHBOURS = 8  # nearest surface points whose tangent planes are tried
@@ -58,8 +60,8 @@ class Surface:
 
     def within(self, lo: np.ndarray, hi: np.ndarray) -> Surface:
         """The points inside the box [lo, hi] (3,), with their normals."""
-        keep = ((self.points >= lo) & (self.points <= hi)).all(axis=1)
-        return Surface(self.points[keep], self.normals[keep])
+        keep = inside(self.points, lo, hi)
+        return Surface(self.points.compress(keep, axis=0), self.normals.compress(keep, axis=0))
 
     def thinned(self, count: int = POINTS) -> Surface:
         if len(self.points) <= count:
@@ -89,9 +91,9 @@ class _NearCells:
         if len(points) == 0:  # nothing is near an empty surface
             self.low, self.mask, self.shape = np.zeros(3), np.zeros(1, bool), (1, 1, 1)
             return
-        self.low = points.min(0)
+        self.low = bounds(points)[0]
         cells = self._cells(points)
-        occupied = np.zeros(tuple(cells.max(0) + 3), bool)
+        occupied = np.zeros(tuple(bounds(cells)[1] + 3), bool)
         occupied[tuple(cells.T)] = True
         self.mask = _dilated(occupied).ravel()
         self.shape = occupied.shape
@@ -181,9 +183,10 @@ class Contact:
         self.reach_m = reach_m
         if reach_m is not None and len(child.points) and len(parent.points):
             grow = reach_m + NEAR_SURFACE_M + EDGE_SLACK_M
+            (clo, chi), (plo, phi) = bounds(child.points), bounds(parent.points)
             child, parent = (
-                child.within(parent.points.min(0) - grow, parent.points.max(0) + grow),
-                parent.within(child.points.min(0) - grow, child.points.max(0) + grow),
+                child.within(plo - grow, phi + grow),
+                parent.within(clo - grow, chi + grow),
             )
         if len(child.points) == 0 or len(parent.points) == 0:  # too far apart to meet
             child = parent = Surface(np.zeros((0, 3)), np.zeros((0, 3)))
@@ -240,10 +243,10 @@ class Contact:
         parent = self.parent.points
         if len(child) == 0:  # too far apart to meet (and so both empty)
             return np.zeros(0, np.intp), np.zeros(0, np.intp)
-        lo, hi = parent.min(0) - grow, parent.max(0) + grow
-        near_child = np.flatnonzero(((child >= lo) & (child <= hi)).all(axis=1))
-        lo, hi = child.min(0) - grow, child.max(0) + grow
-        near_parent = np.flatnonzero(((parent >= lo) & (parent <= hi)).all(axis=1))
+        lo, hi = bounds(parent)
+        near_child = np.flatnonzero(inside(child, lo - grow, hi + grow))
+        lo, hi = bounds(child)
+        near_parent = np.flatnonzero(inside(parent, lo - grow, hi + grow))
         return near_child, near_parent
 
     def _penetration_of(

@@ -13,16 +13,18 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..boxes import bounds, inside
 from ..grasping.kabsch import kabsch
 
 REGION_M = 0.02  # fitted points this close to a contact point make up the region
 MATCH_M = 0.01  # observed points farther than this from the region are not its match
 MIN_MATCHES = 30
 REGION_POINTS = 400
+ITERATIONS = 10  # ICP steps
 
 
 def align_region(
-    completed: np.ndarray, indices: np.ndarray, observed: np.ndarray, iterations: int = 10
+    completed: np.ndarray, indices: np.ndarray, observed: np.ndarray, iterations: int = ITERATIONS
 ) -> np.ndarray:
     """The rigid transform (4, 4) that moves the fitted region around ``completed[indices]``
     onto ``observed`` (M, 3); the identity where too little of it is in view."""
@@ -32,8 +34,8 @@ def align_region(
     candidates = completed[::4]
     # ... and of those only the ones in the contact's box grown by REGION_M can be that near:
     # the tree's bounded query then sees a contact's share of them (exact: the same region)
-    lo, hi = contact.min(0) - REGION_M, contact.max(0) + REGION_M
-    candidates = candidates[((candidates >= lo) & (candidates <= hi)).all(axis=1)]
+    lo, hi = bounds(contact)
+    candidates = candidates.compress(inside(candidates, lo - REGION_M, hi + REGION_M), axis=0)
     d, _ = cKDTree(contact, balanced_tree=False, compact_nodes=False).query(
         candidates, distance_upper_bound=REGION_M
     )
