@@ -43,19 +43,31 @@ class Surface:
         area, then a point in each by two uniforms, folded into the triangle), done here on
         the arrays: building a Trimesh and its caches for it was 1 ms of the 2.7 a placement's
         sampling took (measured; the points and normals agree to 1e-16)."""
-        tri = np.asarray(vertices, np.float64)[np.asarray(faces)]  # (F, 3, 3)
-        edges = tri[:, 1:] - tri[:, :1]  # (F, 2, 3)
-        cross = np.cross(edges[:, 0], edges[:, 1])  # (F, 3)
+        # column by column, as 1-D arrays: the (N, 3) forms' broadcasts ran a three-long inner
+        # loop per row (0.9 against 1.4 ms for 6,000 points; the same bits)
+        v, f = np.asarray(vertices, np.float64), np.asarray(faces)
+        corner = [[v[f[:, j], i] for i in range(3)] for j in range(3)]  # [corner][axis]: (F,)
+        e0 = [corner[1][i] - corner[0][i] for i in range(3)]  # the two edges from corner 0
+        e1 = [corner[2][i] - corner[0][i] for i in range(3)]
+        cross = np.stack(
+            [
+                e0[(i + 1) % 3] * e1[(i + 2) % 3] - e0[(i + 2) % 3] * e1[(i + 1) % 3]
+                for i in range(3)
+            ],
+            axis=1,
+        )  # (F, 3)
         area = np.linalg.norm(cross, axis=1)  # (F,) twice the area: only ratios matter
         rng = np.random.default_rng(seed)
         cumulative = np.cumsum(area)
         face = _bins(cumulative, rng.random(count) * cumulative[-1])  # (count,)
-        uv = rng.random((count, 2, 1))
-        outside = uv.sum(axis=1).ravel() > 1.0
+        uv = rng.random((count, 2))
+        outside = uv[:, 0] + uv[:, 1] > 1.0
         uv[outside] = 1.0 - uv[outside]  # the far half of the square folded onto the triangle
-        # the two edges' sum written out: the same sum as .sum(axis=1), in half its time
-        points = tri[face, 0] + (uv[:, 0] * edges[face, 0] + uv[:, 1] * edges[face, 1])
-        normals = cross[face] / np.maximum(area[face], 1e-300)[:, None]
+        u, w = uv[:, 0], uv[:, 1]
+        points = np.stack(
+            [corner[0][i][face] + (u * e0[i][face] + w * e1[i][face]) for i in range(3)], axis=1
+        )
+        normals = (cross / np.maximum(area, 1e-300)[:, None])[face]
         return cls(points, normals)
 
     def within(self, lo: np.ndarray, hi: np.ndarray) -> Surface:
@@ -93,20 +105,27 @@ class _NearCells:
             return
         self.low = bounds(points)[0]
         cells = self._cells(points)
-        occupied = np.zeros(tuple(bounds(cells)[1] + 3), bool)
-        occupied[tuple(cells.T)] = True
+        occupied = np.zeros(tuple(int(c.max()) + 3 for c in cells), bool)
+        occupied[tuple(cells)] = True
         self.mask = _dilated(occupied).ravel()
         self.shape = occupied.shape
 
-    def _cells(self, points: np.ndarray) -> np.ndarray:
-        # two cells of margin below (the dilation's, and a border that stays empty, onto which
-        # points outside the grid are clipped: a lookup with no bounds test), and above
-        return np.floor((points - self.low) / NEAR_SURFACE_M).astype(np.int64) + 2
+    def _cells(self, points: np.ndarray) -> list[np.ndarray]:
+        """Each point's cell, axis by axis (3 x (P,)): as 1-D arrays, not an (P, 3) one (see
+        models/boxes). Two cells of margin below (the dilation's, and a border that stays
+        empty, onto which points outside the grid are clipped: a lookup with no bounds
+        test), and above."""
+        return [
+            np.floor((points[:, i] - self.low[i]) / NEAR_SURFACE_M).astype(np.int64) + 2
+            for i in range(3)
+        ]
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Indices of the points that may be near (the rest are not)."""
-        cells = np.clip(self._cells(points), 0, np.array(self.shape) - 1)  # (P, 3)
-        return np.flatnonzero(self.mask[np.ravel_multi_index(cells.T, self.shape)])
+        x, y, z = (
+            np.clip(c, 0, n - 1) for c, n in zip(self._cells(points), self.shape, strict=True)
+        )
+        return np.flatnonzero(self.mask[(x * self.shape[1] + y) * self.shape[2] + z])
 
 
 def _dilated(grid: np.ndarray) -> np.ndarray:
