@@ -12,6 +12,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from warpgrasp.models.placing.contact import (
+    LIFT_TOLERANCE_M,
     NEAR_SURFACE_M,
     TOLERANCE_M,
     Contact,
@@ -155,6 +156,22 @@ def test_overlap_depth_and_separation():
     # resting: it can be lowered by the gap and no further
     lifted = Contact(_box_surface([0.05, 0.05, 0.05], [0, 0, 0.045]), slab)
     assert abs(lifted.travel_until_contact(np.array([0, 0, -1.0])) - 0.01) < 0.0015
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(0.002, 0.025), st.floats(-0.3, 0.3))
+def test_a_lift_out_of_an_overlap_is_the_least_one(sunk, tilt):
+    """The lift along an axis clears the overlap and is the least that does, to
+    LIFT_TOLERANCE_M, wherever the search starts from (a tilted lift: its guess is off)."""
+    slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])  # top at 10 mm
+    contact = Contact(_box_surface([0.05, 0.05, 0.05], [0, 0, 0.035 - sunk]), slab)
+    along = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    lift = contact.separate(along=along, longest_m=0.04)
+    length = float(np.linalg.norm(lift))
+    assert 0.0 < length < 0.04
+    assert contact.penetration_m(lift) <= TOLERANCE_M
+    shorter = along * (length - LIFT_TOLERANCE_M - 1e-4)
+    assert contact.penetration_m(shorter) > TOLERANCE_M
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))

@@ -22,6 +22,9 @@ TOLERANCE_M = 0.001  # depth below this is contact, not interpenetration
 NEAR_SURFACE_M = 0.005  # depth is read only this close to the other's surface (walls are 2-8 mm)
 NEIGHBOURS = 8  # nearest surface points whose tangent planes are tried
 EDGE_SLACK_M = 0.003  # ... those at most this much farther than the nearest
+# a lift out of an overlap is found to this: a placement lets the child go 10 mm above it in
+# any case (placing/predict.RELEASE_CLEARANCE_M), and each halving is a check of the overlap
+LIFT_TOLERANCE_M = 0.0005
 POINTS = 20000  # surface points per object: about 2 mm apart on a 30 cm box
 
 
@@ -268,19 +271,26 @@ class Contact:
         near_parent = np.flatnonzero(inside(parent, lo - grow, hi + grow))
         return near_child, near_parent
 
+    def _depths_of(
+        self, offset: np.ndarray, child: np.ndarray | slice, parent: np.ndarray | slice
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``depths(offset)`` of the child's points ``child`` and the parent's ``parent``
+        (indices) alone."""
+        d1, n1 = _depths(
+            self.child.points[child] + offset, self.parent, self._parent_tree, self._parent_cells
+        )
+        d2, n2 = _depths(
+            self.parent.points[parent] - offset, self.child, self._child_tree, self._child_cells
+        )
+        return d1, n1, d2, n2
+
     def _penetration_of(
         self, offset: np.ndarray, child: np.ndarray | slice, parent: np.ndarray | slice
     ) -> float:
         """``penetration_m(offset)`` judged on the child's points ``child`` and the parent's
         ``parent`` (indices) alone."""
-        d1, _ = _depths(
-            self.child.points[child] + offset, self.parent, self._parent_tree, self._parent_cells
-        )
-        d2, _ = _depths(
-            self.parent.points[parent] - offset, self.child, self._child_tree, self._child_cells
-        )
-        deepest = min(d1.min(initial=np.inf), d2.min(initial=np.inf))
-        return float(max(0.0, -deepest))
+        d1, _, d2, _ = self._depths_of(offset, child, parent)
+        return _deepest(d1, d2)
 
     def separate(
         self, iterations: int = 4, along: np.ndarray | None = None, longest_m: float = 0.02
@@ -310,21 +320,36 @@ class Contact:
         return offset
 
     def _clearing(self, offset: np.ndarray, direction: np.ndarray, longest: float) -> float:
-        """The least distance along ``direction`` from ``offset`` that clears the overlap, to
-        0.25 mm (``longest`` when none up to it does)."""
+        """The least distance along ``direction`` (3,), unit, from ``offset`` that clears the
+        overlap, to LIFT_TOLERANCE_M (``longest`` when none up to it does).
+
+        Searched from where the depths at ``offset``, linearised, say the overlap clears (each
+        point inside needs its depth over its normal's share of the direction): bisecting all
+        of ``longest`` took eight overlap checks, this five to seven on the bench's first trials."""
         self._within_reach(offset, longest)
         sweep = self._in_reach(offset, longest)
 
         def clear(d: float) -> bool:
             return self._penetration_of(offset + direction * d, *sweep) <= TOLERANCE_M
 
+        d1, n1, d2, n2 = self._depths_of(offset, *sweep)
         # most transfers leave nothing to clear (20 of 24 bench placements along the axis,
-        # SYNTHETIC): one check then, not the search's eight
-        if clear(0.0):
+        # SYNTHETIC): one check then
+        if _deepest(d1, d2) <= TOLERANCE_M:
             return 0.0
-        if not clear(longest):
-            return longest
-        return _bisect(clear, 0.0, longest)[1]
+        # a move t along the direction changes d1 by t n1·dir and d2 by -t n2·dir; points whose
+        # normal is nearly across the direction are not cleared by it (left to the search)
+        rates = np.concatenate([n1 @ direction, -(n2 @ direction)])  # (C + P,)
+        depths = np.concatenate([d1, d2])
+        lifting = (depths < -TOLERANCE_M) & (rates > 0.2)
+        guess = float(((-TOLERANCE_M - depths[lifting]) / rates[lifting]).max(initial=0.0))
+        lo, hi = 0.0, min(longest, 1.25 * guess + LIFT_TOLERANCE_M)
+        if not clear(hi):  # short of the guess (a sliver's depth says little): doubled
+            if hi >= longest or not clear(longest):
+                return longest
+            while not clear(hi):
+                lo, hi = hi, min(longest, 2.0 * hi)
+        return _bisect(clear, lo, hi, LIFT_TOLERANCE_M)[1]
 
     def travel_until_contact(
         self, direction: np.ndarray, travel_m: float = 0.3, step_m: float = 0.004
@@ -341,9 +366,16 @@ class Contact:
         return _bisect(blocked, free, free + step_m)[0]
 
 
-def _bisect(flips: Callable[[float], bool], lo: float, hi: float) -> tuple[float, float]:
-    """Narrow [lo, hi], where ``flips`` is false at lo and true at hi, to 0.25 mm."""
-    while hi - lo > 0.00025:
+def _deepest(d1: np.ndarray, d2: np.ndarray) -> float:
+    """The deepest interpenetration (m, 0 where none) of two arrays of signed distances."""
+    return float(max(0.0, -min(d1.min(initial=np.inf), d2.min(initial=np.inf))))
+
+
+def _bisect(
+    flips: Callable[[float], bool], lo: float, hi: float, tolerance: float = 0.00025
+) -> tuple[float, float]:
+    """Narrow [lo, hi], where ``flips`` is false at lo and true at hi, to ``tolerance``."""
+    while hi - lo > tolerance:
         mid = (lo + hi) / 2
         lo, hi = (lo, mid) if flips(mid) else (mid, hi)
     return lo, hi
