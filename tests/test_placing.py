@@ -394,6 +394,8 @@ def test_a_contact_kept_to_its_reach_judges_as_the_whole_surfaces(seed, sunk, re
     )
     with pytest.raises(ValueError, match="past this contact's reach"):
         kept.penetration_m(np.array([0.0, 0.0, reach * 1.01 + 1e-6]))
+    # the free separation stays within the reach (sunk deeper than it: not all the way out)
+    assert np.linalg.norm(kept.separate()) <= reach + 1e-9
 
 
 def test_a_child_already_clear_is_not_moved():

@@ -314,9 +314,12 @@ class Contact:
             depth = np.concatenate([d1[in1], d2[in2]])  # (M,)
             step = np.linalg.solve(rows.T @ rows + 1e-6 * np.eye(3), -rows.T @ depth)
             length = float(np.linalg.norm(step))
-            if length < 1e-5:
+            longest = 1.5 * length
+            if self.reach_m is not None:  # no further from where it started than the reach
+                longest = min(longest, self.reach_m - float(np.linalg.norm(offset)))
+            if length < 1e-5 or longest < 1e-5:
                 break
-            offset = offset + step / length * self._clearing(offset, step / length, 1.5 * length)
+            offset = offset + step / length * self._clearing(offset, step / length, longest)
         return offset
 
     def _clearing(self, offset: np.ndarray, direction: np.ndarray, longest: float) -> float:

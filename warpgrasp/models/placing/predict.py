@@ -145,23 +145,27 @@ def predict_placement(
     seconds = time.perf_counter() - t0
     motion, pose, pre = pred.motion, pred.pose, pred.pre_place
     t1 = time.perf_counter()
-    contact = Contact(
-        Surface.from_mesh(_moved(child.vertices, motion), child.faces, REFINE_POINTS),
-        Surface.from_mesh(parent.vertices, parent.faces, REFINE_POINTS),
-        reach_m=CONTACT_REACH_M,
-    )
-    if anchor is not None and refine:
+    child_surface = Surface.from_mesh(_moved(child.vertices, motion), child.faces, REFINE_POINTS)
+    parent_surface = Surface.from_mesh(parent.vertices, parent.faces, REFINE_POINTS)
+    offset = np.zeros(3)
+    if refine and anchor is not None:
         offset = threading_offset(_moved(child.completed, motion), anchor.rod)
-    else:
+        if np.linalg.norm(offset) > REFINE_MAX_M:
+            offset = np.zeros(3)
+        # only the overlap where it was threaded is asked for (it is reported)
+        contact = Contact(child_surface, parent_surface, reach_m=float(np.linalg.norm(offset)))
+    elif refine:
+        contact = Contact(child_surface, parent_surface, reach_m=CONTACT_REACH_M)
         # a child put on the parent's axis is lifted out along it: moved across, it leaves the
         # axis it was put on (a bowl centred on a mug was pushed 5-20 mm sideways off the rim).
         # Searched past REFINE_MAX_M, so that a lift that does not clear is left undone below
-        longest = 1.5 * REFINE_MAX_M
-        offset = contact.separate(along=pred.axis, longest_m=longest) if refine else np.zeros(3)
-    if np.linalg.norm(offset) > REFINE_MAX_M:
-        offset = np.zeros(3)
-    if refine and anchor is None and pred.axis is not None:  # let go above the contact
-        offset = offset + pred.axis / np.linalg.norm(pred.axis) * RELEASE_CLEARANCE_M
+        offset = contact.separate(along=pred.axis, longest_m=1.5 * REFINE_MAX_M)
+        if np.linalg.norm(offset) > REFINE_MAX_M:
+            offset = np.zeros(3)
+        if pred.axis is not None:  # let go above the contact
+            offset = offset + pred.axis / np.linalg.norm(pred.axis) * RELEASE_CLEARANCE_M
+    else:
+        contact = Contact(child_surface, parent_surface, reach_m=0.0)
     shift = np.eye(4)
     shift[:3, 3] = offset
     return Placement(
