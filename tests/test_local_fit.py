@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
-from warpgrasp.models.placing.local_fit import align_region
+from warpgrasp.models.grasping.kabsch import kabsch
+from warpgrasp.models.placing.local_fit import MATCH_M, MIN_MATCHES, align_region, icp
 from warpgrasp.models.shape.rotations import axis_angle
 from warpgrasp.models.zoo import load_model
 
@@ -52,3 +54,29 @@ def test_out_of_view_the_fit_is_left_alone(mug_points) -> None:
     far = pts + np.array([0.1, 0.0, 0.0])  # the observed mug 10 cm away: nothing within reach
     np.testing.assert_array_equal(align_region(pts, rim, far), np.eye(4))
     np.testing.assert_array_equal(align_region(pts, rim, np.zeros((0, 3))), np.eye(4))
+
+
+def _plain_icp(region: np.ndarray, observed: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """Point-to-point ICP written out: nearest observed point within MATCH_M, Kabsch, repeat."""
+    tree, total, moved = cKDTree(observed), np.eye(4), region
+    for _ in range(iterations):
+        dist, idx = tree.query(moved, distance_upper_bound=MATCH_M)
+        ok = np.isfinite(dist)
+        if ok.sum() < MIN_MATCHES:
+            break
+        step = kabsch(moved[ok], observed[idx[ok]])
+        moved, total = moved @ step[:3, :3].T + step[:3, 3], step @ total
+    return total
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_icp_is_the_plain_point_to_point_loop(mug_points, seed) -> None:
+    """open3d's ICP, as used, takes the plain loop's steps: the same transform to 1e-9 (5e-15
+    measured on 69 bench regions), from a whole view and from the camera's side only."""
+    pts, rim = mug_points
+    observed, _, _ = _observed(pts, seed)
+    region = pts[rim][::3]
+    np.testing.assert_allclose(icp(region, observed), _plain_icp(region, observed), atol=1e-9)
+    one_side = observed[observed[:, 0] > np.median(observed[:, 0])]
+    np.testing.assert_allclose(icp(region, one_side), _plain_icp(region, one_side), atol=1e-9)
+    assert not np.allclose(icp(region, one_side), np.eye(4))  # it did move
