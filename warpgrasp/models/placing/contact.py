@@ -103,8 +103,9 @@ class _NearCells:
     the points of a placement near the other object are a few percent of them."""
 
     def __init__(self, points: np.ndarray):
+        self.shape: tuple[int, ...] = (1, 1, 1)
         if len(points) == 0:  # nothing is near an empty surface
-            self.low, self.mask, self.shape = np.zeros(3), np.zeros(1, bool), (1, 1, 1)
+            self.low, self.mask = np.zeros(3), np.zeros(1, bool)
             return
         self.low = bounds(points)[0]
         cells = self._cells(points)
