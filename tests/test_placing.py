@@ -346,18 +346,26 @@ def test_the_near_cells_dilation_is_scipys_with_the_cube(seed, shape, share):
     np.testing.assert_array_equal(_dilated(grid), expected)
 
 
-@settings(max_examples=30, deadline=None)
-@given(
-    st.integers(0, 2**31 - 1),
-    st.floats(0.0, 0.04),  # how deep the block starts in the slab, metres
-    st.floats(0.005, 0.04),  # the sweep's reach
+# a seed, how deep the block starts in the slab (m) and a reach (m: of a sweep, or a contact)
+_SUNK_BLOCKS_AND_REACHES = given(
+    st.integers(0, 2**31 - 1), st.floats(0.0, 0.04), st.floats(0.005, 0.04)
 )
-def test_a_sweeps_depth_checks_on_the_points_in_its_reach_are_the_whole_surfaces(seed, sunk, reach):
-    """Along a sweep, only the points in reach of the other's box are judged: at every offset
-    up to the reach, the same penetration as both whole surfaces give."""
+
+
+def _block_sunk_in_a_slab(seed: int, sunk: float) -> tuple[np.random.Generator, Surface, Surface]:
+    """A block sunk ``sunk`` metres into a slab's top somewhere over it, and the draw's rng."""
     rng = np.random.default_rng(seed)
     slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])
     block = _box_surface([0.05, 0.08, 0.04], [*rng.uniform(-0.1, 0.1, 2), 0.03 - sunk])
+    return rng, block, slab
+
+
+@settings(max_examples=30, deadline=None)
+@_SUNK_BLOCKS_AND_REACHES
+def test_a_sweeps_depth_checks_on_the_points_in_its_reach_are_the_whole_surfaces(seed, sunk, reach):
+    """Along a sweep, only the points in reach of the other's box are judged: at every offset
+    up to the reach, the same penetration as both whole surfaces give."""
+    rng, block, slab = _block_sunk_in_a_slab(seed, sunk)
     contact = Contact(block, slab)
     direction = rng.normal(size=3)
     direction /= np.linalg.norm(direction)
@@ -370,18 +378,12 @@ def test_a_sweeps_depth_checks_on_the_points_in_its_reach_are_the_whole_surfaces
 
 
 @settings(max_examples=30, deadline=None)
-@given(
-    st.integers(0, 2**31 - 1),
-    st.floats(0.0, 0.04),  # how deep the block starts in the slab, metres
-    st.floats(0.005, 0.04),  # the contact's reach
-)
+@_SUNK_BLOCKS_AND_REACHES
 def test_a_contact_kept_to_its_reach_judges_as_the_whole_surfaces(seed, sunk, reach):
     """A contact built with ``reach_m`` keeps only the points that can meet within it: at
     every offset up to the reach, the same penetration and the same lift as the whole surfaces
     give; past it, an error that says so."""
-    rng = np.random.default_rng(seed)
-    slab = _box_surface([0.2, 0.2, 0.02], [0, 0, 0.0])
-    block = _box_surface([0.05, 0.08, 0.04], [*rng.uniform(-0.1, 0.1, 2), 0.03 - sunk])
+    rng, block, slab = _block_sunk_in_a_slab(seed, sunk)
     whole, kept = Contact(block, slab), Contact(block, slab, reach_m=reach)
     assert len(kept.parent.points) < len(whole.parent.points)  # the slab's far part is gone
     for _ in range(5):

@@ -87,8 +87,8 @@ class Surface:
 
 def _bins(edges: np.ndarray, values: np.ndarray) -> np.ndarray:
     """``np.searchsorted(edges, values)``, searched in sorted order: the same indices in half
-    the time (0.26 against 0.52 ms for 6,000 values in 2,000 bins, measured), the binary
-    searches of sorted values walking the same branches."""
+    the time, the sort included (0.26 against 0.52 ms for 6,000 values in 2,000 bins,
+    measured)."""
     order = np.argsort(values)
     out = np.empty(len(values), np.intp)
     out[order] = np.searchsorted(edges, values[order])
@@ -198,8 +198,8 @@ class Contact:
     its points inside the other's bounding box grown by the reach and the depth's own reach
     (NEAR_SURFACE_M + EDGE_SLACK_M): exact, as a point outside it is never within
     NEAR_SURFACE_M of the other surface nor among a judged point's neighbours there, and the
-    trees and cells are built on the part where the objects meet (a bowl's rim and the top of
-    its mug: about a third of their points)."""
+    trees and cells are built on the part where the objects meet (a mug on its tree: 27% of
+    the tree's points, its branch and upper post; a bowl on a mug: 57-65% of each, measured)."""
 
     def __init__(self, child: Surface, parent: Surface, reach_m: float | None = None):
         child, parent = child.thinned(), parent.thinned()
@@ -329,7 +329,8 @@ class Contact:
 
         Searched from where the depths at ``offset``, linearised, say the overlap clears (each
         point inside needs its depth over its normal's share of the direction): bisecting all
-        of ``longest`` took eight overlap checks, this five to seven on the bench's first trials."""
+        of ``longest`` took eight overlap checks; from the guess, the two sunk bowls of the
+        bench's first clean trials took 6 and 7, two sunk bottles 5 and 11 (a guess short)."""
         self._within_reach(offset, longest)
         sweep = self._in_reach(offset, longest)
 
@@ -337,8 +338,8 @@ class Contact:
             return self._penetration_of(offset + direction * d, *sweep) <= TOLERANCE_M
 
         d1, n1, d2, n2 = self._depths_of(offset, *sweep)
-        # most transfers leave nothing to clear (20 of 24 bench placements along the axis,
-        # SYNTHETIC): one check then
+        # most transfers leave nothing to clear (11 of the 16 along the axis in the bench's
+        # first clean trials, SYNTHETIC): one check then
         if _deepest(d1, d2) <= TOLERANCE_M:
             return 0.0
         # a move t along the direction changes d1 by t n1·dir and d2 by -t n2·dir; points whose
