@@ -13,11 +13,11 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = 
         raise ValueError(
             f"kabsch needs two (N>=3, 3) arrays of equal shape, got {src.shape} and {dst.shape}"
         )
-    if weights is None:  # the common case, without the weights' arithmetic (ICP calls it often)
+    if weights is None:  # the common case, without the weights' arithmetic
         n = len(src)
         cs, cd = src.sum(axis=0) / n, dst.sum(axis=0) / n
-        # the centred sum as the plain one less its mean's share: no centred copies (ICP's
-        # 400-point calls 56 against 79 us, measured); the scale does not change the rotation
+        # the centred sum as the plain one less its mean's share: no centred copies (56 against
+        # 79 us for 400 points, measured); the scale does not change the rotation
         h = src.T @ dst - n * np.outer(cs, cd)  # (3, 3)
     else:
         w = np.asarray(weights, dtype=np.float64)

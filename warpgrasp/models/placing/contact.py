@@ -237,13 +237,7 @@ class Contact:
         """Signed distances of the moved child's points in the parent (C,) and of the parent's
         points in the moved child (P,), with the normals there (C, 3), (P, 3)."""
         self._within_reach(offset)
-        d1, n1 = _depths(
-            self.child.points + offset, self.parent, self._parent_tree, self._parent_cells
-        )
-        d2, n2 = _depths(
-            self.parent.points - offset, self.child, self._child_tree, self._child_cells
-        )
-        return d1, n1, d2, n2
+        return self._depths_of(offset, slice(None), slice(None))
 
     def penetration_m(self, offset: np.ndarray | None = None) -> float:
         """The deepest interpenetration at ``offset`` (3,), metres; 0 where they only touch."""

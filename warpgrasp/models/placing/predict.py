@@ -147,7 +147,6 @@ def predict_placement(
     t1 = time.perf_counter()
     child_surface = Surface.from_mesh(_moved(child.vertices, motion), child.faces, REFINE_POINTS)
     parent_surface = Surface.from_mesh(parent.vertices, parent.faces, REFINE_POINTS)
-    offset = np.zeros(3)
     if refine and anchor is not None:
         offset = threading_offset(_moved(child.completed, motion), anchor.rod)
         if np.linalg.norm(offset) > REFINE_MAX_M:
@@ -165,6 +164,7 @@ def predict_placement(
         if pred.axis is not None:  # let go above the contact
             offset = offset + pred.axis / np.linalg.norm(pred.axis) * RELEASE_CLEARANCE_M
     else:
+        offset = np.zeros(3)
         contact = Contact(child_surface, parent_surface, reach_m=0.0)
     shift = np.eye(4)
     shift[:3, 3] = offset
