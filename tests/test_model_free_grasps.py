@@ -8,11 +8,14 @@ import re
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from warpgrasp.models.grasping.collision import colliding_points
 from warpgrasp.models.grasping.gripper import ROBOTIQ_2F85, points_in_box
-from warpgrasp.models.grasping.model_free import model_free_grasps
+from warpgrasp.models.grasping.model_free import leaning, model_free_grasps
 from warpgrasp.models.shape.learning import sample_surface
+from warpgrasp.models.shape.rotations import random_rotations
 from warpgrasp.pipelines.clouds import ObjectCloud
 from warpgrasp.pipelines.grasp import GraspStage
 from warpgrasp.pipelines.shape import ShapedObject
@@ -99,6 +102,50 @@ def test_a_grasp_on_an_object_standing_on_another_backs_off_its_support() -> Non
         held = points_in_box(eraser, g.pose, ROBOTIQ_2F85.closing_region(g.width_m)).sum()
         assert held > 20
         assert g.parts["cleared_mm"] <= ROBOTIQ_2F85.pad_depth_m / 2 * 1000 + 1e-6
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-80.0, 80.0))
+def test_leaning_turns_a_grasp_about_its_closing_axis_through_its_tcp(
+    seed: int, deg: float
+) -> None:
+    rng = np.random.default_rng(seed)
+    pose = np.eye(4)
+    pose[:3, :3] = random_rotations(1, rng)[0]
+    pose[:3, 3] = rng.normal(size=3)
+    out = leaning(pose, deg)
+    assert np.allclose(out[:3, 0], pose[:3, 0], atol=1e-12)  # the pads close as before
+    assert np.allclose(out[:3, 3], pose[:3, 3], atol=1e-12)  # ... on the same point
+    assert np.isclose(out[:3, 2] @ pose[:3, 2], np.cos(np.deg2rad(deg)), atol=1e-12)
+    assert np.allclose(out[:3, :3].T @ out[:3, :3], np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(out[:3, :3]), 1.0)
+    assert np.array_equal(out[3], [0.0, 0.0, 0.0, 1.0])
+
+
+def test_a_low_object_whose_upright_grasps_a_tall_neighbour_blocks_is_taken_leaning() -> None:
+    """A 10 x 4 cm eraser lying on a long box, a 22 cm tin beside its middle: every upright
+    grasp's palm (15 cm along the closing) is in the tin and every side grasp's in the box, as
+    on a real table (tabletop_06). The top grasps leaning along the eraser clear both, with the
+    pads across its 4 cm; without the tin the upright grasps come first, as before."""
+    eraser = _box([0.10, 0.04, 0.025], z0=0.06, count=2000)
+    support = _box([0.30, 0.10, 0.06], count=6000)
+    tin = trimesh.creation.cylinder(radius=0.03, height=0.22)
+    tin.apply_translation([0.0, 0.085, 0.11])
+    scene = np.vstack([support, sample_surface(tin, 6000, seed=3)])
+    stage = GraspStage({})
+    got = stage.grasps(_unknown(eraser), scene, UP, 0.0)
+    assert got, "a leaning grasp"
+    for g in got:
+        assert g.source == "geometric.leaning"
+        lean = np.degrees(np.arccos(-g.pose[:3, 2] @ UP))
+        assert 15.0 <= lean <= 55.0
+        assert abs(g.pose[:3, 0] @ [0.0, 1.0, 0.0]) > 0.95  # closing across the 4 cm
+        assert abs(g.pose[:3, 2] @ [1.0, 0.0, 0.0]) > 0.3  # leaning along the eraser
+        assert colliding_points(g.pose, ROBOTIQ_2F85, g.width_m, scene) <= 3
+        held = points_in_box(eraser, g.pose, ROBOTIQ_2F85.closing_region(g.width_m)).sum()
+        assert held > 20
+    alone = stage.grasps(_unknown(eraser), support, UP, 0.0)
+    assert alone and alone[0].source != "geometric.leaning"
 
 
 def test_a_hidden_back_counts_as_deep_as_the_object_is_wide() -> None:

@@ -11,7 +11,12 @@ import numpy as np
 from ..models.grasping.collision import below_plane, box_counts, colliding_counts
 from ..models.grasping.demonstration import Demonstration, transfer
 from ..models.grasping.gripper import ROBOTIQ_2F85, Gripper, box_corners, points_in_box
-from ..models.grasping.model_free import CLEARANCE_M, model_free_grasps, narrowest_span
+from ..models.grasping.model_free import (
+    CLEARANCE_M,
+    leaning_grasps,
+    model_free_grasps,
+    narrowest_span,
+)
 from .clouds import voxel_downsample
 from .shape import ShapedObject
 
@@ -168,6 +173,19 @@ class GraspStage:
             # wide for the stroke): what was seen of it is the last resort
             from_seen = self._geometric(seen, up, view_dir)
             kept = self._feasible(from_seen, obj, obstacles, own_fine, up, offset, view_dir)
+        # every upright grasp is blocked (a taller neighbour over the palm): the top grasps
+        # leaning away, of the completed shape, then of what was seen
+        shapes = [(obj.fit.completed, None)] if obj.fit is not None else []
+        for points, view in [*shapes, (seen, view_dir)]:
+            if kept:
+                break
+            lean = [
+                Candidate(pose, width, f"geometric.{family}")
+                for pose, width, family in leaning_grasps(
+                    points, _up_or_camera(up), self.gripper, view=view
+                )
+            ]
+            kept = self._feasible(lean, obj, obstacles, own_fine, up, offset, view_dir)
         # a user's demonstrations first whatever their scores (a bonus alone did not keep them
         # there: one whose self-check refit turned the mug 220 deg, 84 mm, fell behind the
         # bundled rim grasp), then by score

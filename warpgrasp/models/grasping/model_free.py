@@ -8,6 +8,8 @@ and the collision checks (batched, see collision.py) are cheap next to a missed 
 - on the rim, from above with one finger inside: what an open container wider than the
   stroke (a wide cup, a bowl, a basket) admits. On a closed object the inner finger lands on
   its top, which the grasp stage's own-point check rejects.
+A fourth, ``leaning_grasps``, is the top grasps leaning away from the vertical, for when every
+upright one is blocked by a taller neighbour.
 Widths are 2-98 percentile spans, so a few stray points do not push a graspable object over
 the stroke; the grasp stage opens a grasp whose finger would still land on the object.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..shape.rotations import axis_angle
 from .gripper import Gripper, grasp_frame
 
 TOP_YAWS = 12
@@ -24,6 +27,8 @@ RIM_AZIMUTHS = 8
 RIM_WIDTH_M = 0.03  # the opening across a rim: walls up to ~15 mm thick fit between the pads
 RIM_BAND_M = 0.015  # the points this far below the top are the rim
 CLEARANCE_M = 0.01  # a grasp opens this much wider than the span it closes across
+# the leans of a top grasp from the vertical, least first (either way about its closing axis)
+LEAN_DEG = (20.0, 35.0, 50.0)
 
 
 def _directions(rot: np.ndarray, count: int, turn: float) -> np.ndarray:
@@ -161,6 +166,41 @@ def model_free_grasps(
             tcp = centre + radial * (edge + 0.008 - RIM_WIDTH_M / 2) + up * (top - rim_depth)
             out.append((grasp_frame(-up, radial, tcp), RIM_WIDTH_M, "rim"))
     return out
+
+
+def leaning(pose: np.ndarray, degrees: float) -> np.ndarray:
+    """A grasp (4, 4) turned by ``degrees`` about its own closing axis (x) through its TCP: the
+    pads close across the same span, square to the same faces, while the approach and the
+    palm lean away from where they were."""
+    out = pose.copy()
+    out[:3, :3] = axis_angle(pose[:3, 0], np.deg2rad(degrees)) @ pose[:3, :3]
+    return out
+
+
+def leaning_grasps(
+    points: np.ndarray,
+    up: np.ndarray,
+    gripper: Gripper,
+    margin: float = CLEARANCE_M,
+    view: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, float, str]]:
+    """The top grasps of ``model_free_grasps`` leaning LEAN_DEG either way about their closing
+    axis, least lean first; family "leaning".
+
+    Why: a palm 15 cm across above a low object is blocked by any taller neighbour within
+    half that: on a real cluttered table (tabletop_06) an eraser lying on a box beside a 22 cm
+    tin had every upright grasp's palm in the tin (110-330 of its points), and leaning ones
+    clear it with the pads on the same faces. Only tried where every upright grasp is blocked
+    (pipelines/grasp.py): they rank after them by their top-down share otherwise."""
+    tops = [
+        (p, w) for p, w, f in model_free_grasps(points, up, gripper, margin, view) if f == "top"
+    ]
+    return [
+        (leaning(pose, sign * deg), width, "leaning")
+        for deg in LEAN_DEG
+        for sign in (1.0, -1.0)
+        for pose, width in tops
+    ]
 
 
 def narrowest_span(points: np.ndarray, up: np.ndarray, view: np.ndarray | None = None) -> float:
