@@ -1,6 +1,6 @@
 """The placement trial's verdicts in pybullet: a bottle stood in a box is placed, one let go
-beside it touches nothing, one laid down in it is tilted; a mug hung on a branch hangs, one
-beside it falls off, one against the tree's base is on the table."""
+beside it touches nothing, one laid down in it, or leaning on its wall, is tilted; a mug hung
+on a branch hangs, one beside it falls off, one against the tree's base is on the table."""
 
 from __future__ import annotations
 
@@ -38,6 +38,13 @@ def test_bottle_in_a_box_verdicts() -> None:
     radius = float(bottle.extents[0]) / 2
     laid = sim.trial(box_pose, _pose(lying, [0.0, 0.0, box_pose[2, 3] + floor + radius + 0.003]))
     assert not laid.success and laid.reason == "tilted", laid
+    # upright is the bottle's own axis against the world's, not how it was let go: leaning
+    # 20 degrees along the box's length it rights itself; across it, on the wall, it stays
+    for axis, verdict in (([0.0, 1.0, 0.0], "placed"), ([1.0, 0.0, 0.0], "tilted")):
+        lean = axis_angle(axis, np.radians(20.0))
+        lowest = float((bottle.vertices @ lean.T)[:, 2].min())
+        out = sim.trial(box_pose, _pose(lean, [0.0, 0.0, box_pose[2, 3] + floor - lowest + 0.002]))
+        assert out.reason == verdict, (axis, out)
 
 
 def test_a_mug_hung_by_its_handle_on_a_branch_hangs() -> None:

@@ -119,3 +119,62 @@ def test_grasp_success_benchmark_runs_on_one_scene(tmp_path) -> None:
     for t in data["trials"]:
         assert set(t) >= {"category", "found", "warped", "fallback", "naive"}
     assert "warped top-1" in proc.stdout  # the table was printed
+
+
+def _inside_any(points: np.ndarray, parts: list[np.ndarray]) -> np.ndarray:
+    """Which points (P, 3) lie inside at least one convex part (its vertices (V, 3))."""
+    from scipy.spatial import ConvexHull
+
+    inside = np.zeros(len(points), bool)
+    for vertices in parts:
+        eq = ConvexHull(vertices).equations  # n.x + c <= 0 inside
+        inside |= (points @ eq[:, :3].T + eq[:, 3]).max(axis=1) <= 0.0
+    return inside
+
+
+@pytest.mark.slow
+def test_component_parts_keep_the_space_between_a_branch_and_its_post_free(
+    tmp_path, monkeypatch
+) -> None:
+    """A post with a straight branch rising from it, and a ring (not convex) beside them:
+    the post and the branch are each their own hull, exactly; the ring is decomposed alone.
+    Points in the crook between the branch and the post, in the ring's hole, and 2 mm off the
+    branch's surface are inside no part. On a procedural mug tree, V-HACD of the whole at its
+    default resolution stands about a voxel proud of the surface: 32% of the points 2 mm out
+    from it lie inside its parts, 4% inside these (where the post meets the base; measured)."""
+    import trimesh
+
+    import warpgrasp.simulation as sim
+    from warpgrasp.models.shape import procedural
+
+    monkeypatch.setattr(sim, "CACHE", tmp_path)
+    rise = np.radians(30.0)
+    d = np.array([np.cos(rise), 0.0, np.sin(rise)])
+    root = np.array([0.0, 0.0, 0.2])
+    post = trimesh.creation.cylinder(0.012, 0.3, sections=16)
+    post.apply_translation([0.0, 0.0, 0.15])
+    branch = trimesh.creation.cylinder(0.005, segment=[root, root + 0.1 * d], sections=12)
+    ring = trimesh.creation.annulus(r_min=0.02, r_max=0.03, height=0.01)
+    ring.apply_translation([0.0, 0.15, 0.05])
+    mesh = trimesh.util.concatenate([post, branch, ring])
+    parts = sim.read_parts(sim.component_parts(mesh))
+    volumes = [trimesh.convex.convex_hull(p).volume for p in parts]
+    for convex in (post, branch):  # each its own hull, exactly
+        assert np.isclose(volumes, convex.volume, rtol=1e-6).sum() == 1
+    assert len(parts) >= 2 + 3  # the ring is several parts
+    crook = root + 0.06 * d - np.array([0.0, 0.0, 0.02])  # under the branch, off the post
+    hole = np.array([0.0, 0.15, 0.05])
+    assert not _inside_any(np.stack([crook, hole]), parts).any()
+    # the solid stays covered: points inside each component are inside some part
+    in_ring = [0.025 * np.cos(0.3), 0.15 + 0.025 * np.sin(0.3), 0.05]  # off V-HACD's cuts
+    inner = np.vstack([root + 0.05 * d, [0.0, 0.0, 0.1], in_ring])
+    assert _inside_any(inner, parts).all()
+    off_branch = root + 0.05 * d + [0.0, 0.005 + 0.002, 0.0]
+    assert not _inside_any(off_branch[None], parts).any()
+    tree = procedural.generate("mug_tree", procedural.HELD_OUT_SEED_START)
+    on, face = trimesh.sample.sample_surface(tree, 3000, seed=0)
+    proud = np.asarray(on) + tree.face_normals[face] * 0.002  # 2 mm off the surface
+    assert _inside_any(proud, sim.read_parts(sim.convex_parts(tree))).mean() > 0.15
+    assert _inside_any(proud, sim.read_parts(sim.component_parts(tree))).mean() < 0.1
+    again = sim.component_parts(mesh)  # cached
+    assert again.read_text() == sim.component_parts(mesh).read_text()

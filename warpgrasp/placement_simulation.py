@@ -7,11 +7,17 @@ of upright, and the two do not interpenetrate. The interpenetration
 test is the original's flip: turn the pair upside down (here: reverse gravity, the parent
 fixed, friction off) and they must come apart; pieces stuck inside one another do not.
 
-Objects collide through their V-HACD convex parts (``simulation.convex_parts``, cached); the
-child's finer (CHILD_PARTS), because at the grasping default the parts close a mug's handle
-hole: on 5 held-out procedural mugs, 3 holes were shut entirely and the other two kept 18% and
-51% of the free cells of a probe grid across it (1,000,000 voxels: 45-91%), so a mug hung
-right on a branch failed the flip test for a hole the real mesh does not have.
+Objects collide through convex parts, one connected component at a time
+(``simulation.component_parts``, cached: a convex component is its own hull, the others are
+V-HACD's); the child's finer (CHILD_PARTS), because at the grasping default the parts close a
+mug's handle hole: on 5 held-out procedural mugs, 3 holes were shut entirely and the other two
+kept 18% and 51% of the free cells of a probe grid across it (1,000,000 voxels: 45-91%), so a
+mug hung right on a branch failed the flip test for a hole the real mesh does not have.
+V-HACD's parts stand about a voxel proud of the surface (a tree's branches up to 6 mm thicker
+at the default resolution: simulation.component_parts); a tree's base, post and branches are
+each convex, and now exact. On the 30 rendered mug-on-tree frames of bench/placement.py
+(SYNTHETIC, the same placements, each judged at four 1e-7 m jitters): 20.5 placed on average
+with the whole-mesh parts, 19.0 with these; the faithful parts are the judge.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import numpy as np
 import trimesh
 
 from .models.shape.rotations import matrix_to_quaternion_xyzw
-from .simulation import _pb, _quiet, convex_parts
+from .simulation import _pb, _quiet, component_parts
 
 # V-HACD settings for the child: voxels and vertices a part (its holes stay open)
 CHILD_PARTS = {"resolution": 1_000_000, "hull_vertices": 64}
@@ -61,8 +67,8 @@ class PlacementSimulator:
     ):
         self.child, self.parent = child, parent
         self.config = config or PlaceTrialConfig()
-        self.child_parts = convex_parts(child, **CHILD_PARTS)
-        self.parent_parts = convex_parts(parent)
+        self.child_parts = component_parts(child, **CHILD_PARTS)
+        self.parent_parts = component_parts(parent)
 
     def trial(self, parent_pose: np.ndarray, child_pose: np.ndarray) -> PlaceTrialResult:
         """The parent fixed at ``parent_pose``, the child let go at ``child_pose`` (4x4, world)."""
@@ -125,10 +131,10 @@ class PlacementSimulator:
         if pb.getContactPoints(child, table, physicsClientId=c):
             return PlaceTrialResult(False, "on the table", drop)
         if cfg.max_tilt_deg is not None:
-            up = np.array(pb.getMatrixFromQuaternion(quat)).reshape(3, 3) @ (
-                child_pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-            )
-            # the child's own up axis: what was world up in the child's frame at release
+            # the child's own up axis (its mesh's z) against the world's: "within 15 degrees
+            # of upright" (METHOD.md), not of how it was let go (that read a bottle let go
+            # lying, or leaning on a wall, and left so, as upright)
+            up = np.array(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)[:, 2]
             tilt = float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
             if tilt > cfg.max_tilt_deg:
                 return PlaceTrialResult(False, "tilted", drop)

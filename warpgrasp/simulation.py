@@ -129,6 +129,67 @@ def convex_parts(
     return out
 
 
+# a component whose volume is at least this share of its convex hull's is convex (a cylinder,
+# a straight tube, a box: float error aside, all of it), and is its own hull
+CONVEX_VOLUME_SHARE = 0.995
+
+
+def component_parts(
+    mesh: trimesh.Trimesh,
+    resolution: int = VHACD_RESOLUTION,
+    hull_vertices: int = VHACD_HULL_VERTICES,
+) -> Path:
+    """Convex parts of ``mesh`` as ``convex_parts`` writes them, one connected component at a
+    time: a convex component is its own hull, exactly; each other one is decomposed alone by
+    V-HACD (at ``resolution``, ``hull_vertices``). Cached by content and settings.
+
+    Why: V-HACD works on voxels, and its parts stand about a voxel proud of the surface: on
+    the first 12 distinct trees of bench/placement.py's rendered mug-on-tree trials, their
+    vertices reached up to 2.6-3.3 mm past the mesh (per tree) and the parts held 1.19-1.34
+    times its volume: a 7-11 mm branch up to 6 mm thicker, where a mug's handle has a few
+    millimetres to spare. A tree
+    is a base, a post and straight branches, each convex: exact here. Apart, no part spans two
+    components either.
+    """
+    key = hashlib.sha1(
+        np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
+        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+    ).hexdigest()[:16]
+    out = CACHE / f"{key}-components-{resolution}-{hull_vertices}.obj"
+    if out.is_file():
+        return out
+    hulls: list[np.ndarray] = []  # each part's vertices (V, 3)
+    for component in mesh.split(only_watertight=False):
+        hull = component.convex_hull
+        if component.is_watertight and component.volume >= CONVEX_VOLUME_SHARE * hull.volume:
+            hulls.append(np.asarray(hull.vertices))
+        else:
+            hulls += read_parts(convex_parts(component, resolution, hull_vertices))
+    lines, base = [], 1
+    for k, vertices in enumerate(hulls):
+        part = trimesh.convex.convex_hull(vertices)
+        lines.append(f"o part_{k}")
+        lines += [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in part.vertices]
+        lines += [f"f {a + base} {b + base} {c + base}" for a, b, c in part.faces]
+        base += len(part.vertices)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out)  # never a half-written file under the cache's name
+    return out
+
+
+def read_parts(path: Path) -> list[np.ndarray]:
+    """The vertices (V, 3) of each part (``o`` object) of a convex-parts .obj."""
+    parts: list[list[list[float]]] = []
+    for line in Path(path).read_text().splitlines():
+        if line.startswith("o "):
+            parts.append([])
+        elif line.startswith("v ") and parts:
+            parts[-1].append([float(x) for x in line.split()[1:4]])
+    return [np.array(p) for p in parts if len(p) >= 4]
+
+
 class GraspSimulator:
     """Trials on one scene: ``meshes`` in the world frame (z up), resting on the table z = 0."""
 
