@@ -141,7 +141,8 @@ def component_parts(
 ) -> Path:
     """Convex parts of ``mesh`` as ``convex_parts`` writes them, one connected component at a
     time: a convex component is its own hull, exactly; each other one is decomposed alone by
-    V-HACD (at ``resolution``, ``hull_vertices``). Cached by content and settings.
+    V-HACD (at ``resolution``, ``hull_vertices``), and a mesh of one non-convex piece is
+    ``convex_parts``'s whole. Cached by content and settings.
 
     Why: V-HACD works on voxels, and its parts stand about a voxel proud of the surface: on
     the first 12 distinct trees of bench/placement.py's rendered mug-on-tree trials, their
@@ -158,11 +159,13 @@ def component_parts(
     out = CACHE / f"{key}-components-{resolution}-{hull_vertices}.obj"
     if out.is_file():
         return out
+    components = mesh.split(only_watertight=False)
+    if len(components) <= 1 and not _convex(mesh):
+        return convex_parts(mesh, resolution, hull_vertices)  # one piece: V-HACD's, as cached
     hulls: list[np.ndarray] = []  # each part's vertices (V, 3)
-    for component in mesh.split(only_watertight=False):
-        hull = component.convex_hull
-        if component.is_watertight and component.volume >= CONVEX_VOLUME_SHARE * hull.volume:
-            hulls.append(np.asarray(hull.vertices))
+    for component in components:
+        if _convex(component):
+            hulls.append(np.asarray(component.convex_hull.vertices))
         else:
             hulls += read_parts(convex_parts(component, resolution, hull_vertices))
     lines, base = [], 1
@@ -177,6 +180,10 @@ def component_parts(
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(out)  # never a half-written file under the cache's name
     return out
+
+
+def _convex(mesh: trimesh.Trimesh) -> bool:
+    return bool(mesh.is_watertight and mesh.volume >= CONVEX_VOLUME_SHARE * mesh.convex_hull.volume)
 
 
 def read_parts(path: Path) -> list[np.ndarray]:
