@@ -309,7 +309,13 @@ the table at the end fails ("on the table"): before, a mug fallen against the tr
 bowl slid off the mug's rim and leaning on it counted as placed (on 30 rendered frames: 3 mugs,
 6 bowls). Since the afternoon of 2026-12-22 a child put on its parent's axis (bowl, bottle) is
 let go 1 cm above where the fitted shapes touch (bowls: 93 / 97% from clean clouds and 73%
-rendered before; REAL mugs 97 / 80% and 87%).
+rendered before; REAL mugs 97 / 80% and 87%). Since 2026-12-25 both objects collide through
+convex parts one connected component at a time, a convex one its own hull (a tree's base, post
+and branches exact: V-HACD's parts stood up to 2.6-3.3 mm proud of them, a branch up to 6 mm
+thicker), and a bottle's tilt is its own axis against the world's (not its turn since it was
+let go). The rows of 2026-12-24 23:01 in the simulation before: mug on tree IW 77 / 80%,
+refined 90 / 70%; bowl on mug IW 90 / 87%; REAL mugs on the tree IW 90 / 97%, refined 90 / 93%;
+rendered mug on tree 67%; the other rows as now.
 
 {table(CLEAN_COLUMNS, rows) if rows else "(not run)"}
 
