@@ -97,6 +97,14 @@ VHACD_RESOLUTION = 100_000  # voxels: enough for grasping (an object's outside i
 VHACD_HULL_VERTICES = 32  # at most this many vertices a convex part
 
 
+def _content_key(mesh: trimesh.Trimesh) -> str:
+    """A mesh's cache key: a hash of its vertices and faces."""
+    return hashlib.sha1(
+        np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
+        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+    ).hexdigest()[:16]
+
+
 def convex_parts(
     mesh: trimesh.Trimesh,
     resolution: int = VHACD_RESOLUTION,
@@ -105,10 +113,7 @@ def convex_parts(
     """A V-HACD decomposition of ``mesh`` as an .obj of convex parts, cached by content and
     settings (``resolution`` in voxels: finer keeps holes open, at about 20 s a mug for
     1,000,000)."""
-    key = hashlib.sha1(
-        np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
-        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
-    ).hexdigest()[:16]
+    key = _content_key(mesh)
     out = CACHE / f"{key}-{resolution}-{hull_vertices}.obj"
     if out.is_file():
         return out
@@ -148,14 +153,10 @@ def component_parts(
     the first 12 distinct trees of bench/placement.py's rendered mug-on-tree trials, their
     vertices reached up to 2.6-3.3 mm past the mesh (per tree) and the parts held 1.19-1.34
     times its volume: a 7-11 mm branch up to 6 mm thicker, where a mug's handle has a few
-    millimetres to spare. A tree
-    is a base, a post and straight branches, each convex: exact here. Apart, no part spans two
-    components either.
+    millimetres to spare. A tree is a base, a post and straight branches, each convex: exact
+    here. Apart, no part spans two components either.
     """
-    key = hashlib.sha1(
-        np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
-        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
-    ).hexdigest()[:16]
+    key = _content_key(mesh)
     out = CACHE / f"{key}-components-{resolution}-{hull_vertices}.obj"
     if out.is_file():
         return out

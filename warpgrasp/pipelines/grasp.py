@@ -64,14 +64,16 @@ def geometric_grasps(
     gripper: Gripper,
     margin: float = CLEARANCE_M,
     view: np.ndarray | None = None,
+    leaning: bool = False,
 ) -> list[Candidate]:
     """Model-free grasps from an object's points (see model_free.py): from above, from the
     side and on the rim; source "geometric.<family>". ``view``: the viewing direction, for
-    the points of a partial view (not a completed shape)."""
-    return [
-        Candidate(pose, width, f"geometric.{family}")
-        for pose, width, family in model_free_grasps(points, up, gripper, margin, view)
-    ]
+    the points of a partial view (not a completed shape). With ``leaning``, the grasps from
+    above leaning away from the vertical instead (``leaning_grasps``)."""
+    found = model_free_grasps(points, up, gripper, margin, view)
+    if leaning:
+        found = leaning_grasps(found)
+    return [Candidate(pose, width, f"geometric.{family}") for pose, width, family in found]
 
 
 def is_geometric(c: Candidate) -> bool:
@@ -134,11 +136,18 @@ class GraspStage:
         return cands
 
     def _geometric(
-        self, points: np.ndarray, up: np.ndarray | None, view_dir: np.ndarray | None = None
+        self,
+        points: np.ndarray,
+        up: np.ndarray | None,
+        view_dir: np.ndarray | None = None,
+        leaning: bool = False,
     ) -> list[Candidate]:
         """Model-free grasps of ``points``; without a table, "up" is the camera's -y.
-        ``view_dir`` for the points of a partial view (what was seen, not a completed shape)."""
-        return geometric_grasps(points, _up_or_camera(up), self.gripper, view=view_dir)
+        ``view_dir`` for the points of a partial view (what was seen, not a completed shape);
+        ``leaning``: the top grasps leaning (``geometric_grasps``)."""
+        return geometric_grasps(
+            points, _up_or_camera(up), self.gripper, view=view_dir, leaning=leaning
+        )
 
     def grasps(
         self,
@@ -179,12 +188,7 @@ class GraspStage:
         for points, view in [*shapes, (seen, view_dir)]:
             if kept:
                 break
-            lean = [
-                Candidate(pose, width, f"geometric.{family}")
-                for pose, width, family in leaning_grasps(
-                    points, _up_or_camera(up), self.gripper, view=view
-                )
-            ]
+            lean = self._geometric(points, up, view, leaning=True)
             kept = self._feasible(lean, obj, obstacles, own_fine, up, offset, view_dir)
         # a user's demonstrations first whatever their scores (a bonus alone did not keep them
         # there: one whose self-check refit turned the mug 220 deg, 84 mm, fell behind the

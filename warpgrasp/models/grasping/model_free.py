@@ -178,23 +178,17 @@ def leaning(pose: np.ndarray, degrees: float) -> np.ndarray:
 
 
 def leaning_grasps(
-    points: np.ndarray,
-    up: np.ndarray,
-    gripper: Gripper,
-    margin: float = CLEARANCE_M,
-    view: np.ndarray | None = None,
+    candidates: list[tuple[np.ndarray, float, str]],
 ) -> list[tuple[np.ndarray, float, str]]:
-    """The top grasps of ``model_free_grasps`` leaning LEAN_DEG either way about their closing
-    axis, least lean first; family "leaning".
+    """The top grasps among ``candidates`` (``model_free_grasps``' pose, width, family) leaning
+    LEAN_DEG either way about their closing axis, least lean first; family "leaning".
 
     Why: a palm 15 cm across above a low object is blocked by any taller neighbour within
     half that: on a real cluttered table (tabletop_06) an eraser lying on a box beside a 22 cm
     tin had every upright grasp's palm in the tin (110-330 of its points), and leaning ones
     clear it with the pads on the same faces. Only tried where every upright grasp is blocked
     (pipelines/grasp.py): they rank after them by their top-down share otherwise."""
-    tops = [
-        (p, w) for p, w, f in model_free_grasps(points, up, gripper, margin, view) if f == "top"
-    ]
+    tops = [(pose, width) for pose, width, family in candidates if family == "top"]
     return [
         (leaning(pose, sign * deg), width, "leaning")
         for deg in LEAN_DEG
