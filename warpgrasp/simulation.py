@@ -161,12 +161,13 @@ def component_parts(
     if out.is_file():
         return out
     components = mesh.split(only_watertight=False)
-    if len(components) <= 1 and not _convex(mesh):
+    convex = [_convex(c) for c in components]
+    if len(components) <= 1 and not any(convex):
         return convex_parts(mesh, resolution, hull_vertices)  # one piece: V-HACD's, as cached
     hulls: list[np.ndarray] = []  # each part's vertices (V, 3)
-    for component in components:
-        if _convex(component):
-            hulls.append(np.asarray(component.convex_hull.vertices))
+    for component, is_convex in zip(components, convex, strict=True):
+        if is_convex:
+            hulls.append(np.asarray(component.convex_hull.vertices))  # cached by _convex
         else:
             hulls += read_parts(convex_parts(component, resolution, hull_vertices))
     lines, base = [], 1
