@@ -8,6 +8,7 @@ touching objects). Its parts, in order:
 - ``proposals``: regions of what stands on the table, cut along those boundaries;
 - ``merging``: parts of one object joined (a bowl's inside, a mug's handle);
 - ``stacking``: an object standing on another, left joined to it, split at its support face;
+  one standing in a container given back what its region took of the container;
 - ``verification``: only what stands on the table, or rests on what does, is an object;
 - ``occlusion``: the pieces of one object that another hides the middle of, joined;
 - ``rims``: the table a mask spreads onto at its outline (a stereo camera's fattened edges),
@@ -29,7 +30,7 @@ from .merging import MergeConfig, join_flat_bases, merge_parts, relabel_like
 from .occlusion import OcclusionConfig, join_occluded
 from .proposals import fill_enclosed, grow_regions, seed_regions
 from .rims import RimConfig, trim_table_rims
-from .stacking import StackingConfig, split_stacked
+from .stacking import StackingConfig, split_stacked, trim_contained
 from .support import find_work_surface
 from .surface import organised_points, pixel_baseline, smooth_depth
 from .verification import VerifyConfig, verify_objects
@@ -160,6 +161,7 @@ def _segment(
     # wall beside the rim, cut by creases on every side and out of the first reach) is theirs
     labels = grow_regions(labels, area, config.refill_reach * reach)
     labels = split_stacked(labels, height, surface.planar, config.stacking, px)
+    labels = trim_contained(labels, height, surface.planar, config.merge)
     masks = verify_objects(labels, area, raw, surface, frame, config.table, config.verify)
     masks = join_occluded(masks, raw, height, surface.planar, frame.color, config.occlusion)
     if config.rims is not None:

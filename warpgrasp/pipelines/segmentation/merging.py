@@ -83,6 +83,14 @@ class MergeConfig:
     # in a crease centimetres deep)
     wall_border_px: int = 10  # at least this much border (640x480)
     wall_concavity_m: float = 0.004
+    # a region rising this far above the wall of an open round container, well within it,
+    # stands in the container (see stands_in): no colour or geometry test joins the two
+    contained_rise_m: float = 0.015
+    contained_fit: float = 0.1  # a round wall's points lie this share of its radius from it
+    contained_cover_deg: float = 90.0  # ... around this much of its circle
+    contained_gap_m: float = 0.01  # what rises over the rim stands this far inside it
+    contained_far_share: float = 0.3  # ... and this share of the wall lies beyond its axis
+    contained_top_m: float = 0.01  # two pieces of the container's wall end at one rim
 
 
 def adjacency(labels: np.ndarray) -> dict[tuple[int, int], int]:
@@ -325,6 +333,129 @@ def _walls_of_one_container(
     return convex_gain_m(xy, hs, part, whole) <= config.wall_concavity_m
 
 
+def round_wall(
+    xy: np.ndarray, h: np.ndarray, centre: np.ndarray
+) -> tuple[np.ndarray, float, float, float]:
+    """The upright cone (a cylinder when straight) that points along the table ``xy`` (N, 2)
+    at heights ``h`` (N,) lie on: its axis (2,), its radius at their mean height and its
+    widening per metre of height, and the points' median distance from it. Two starts, the
+    points' circle and ``centre`` (2,): a bowl's inner wall seen from above is an arc whose
+    radius shrinks towards the floor (tabletop_02's, 6 cm at the rim and 3 cm low down),
+    which fits no circle in the plane, and its algebraic circle misleads.
+
+    Gauss-Newton, reweighted as a soft L1 loss (the flying pixels at a wall's edges do not
+    pull the cone off it), on at most 300 of the points: scipy's least_squares took 10 ms a
+    pair, a fifth of a cluttered frame's segmentation, for the same fits."""
+    step = max(1, len(h) // 300)  # a cone has four parameters: 300 points are plenty
+    xy, h = xy[::step], h[::step] - float(h.mean())
+    x, y = xy[:, 0], xy[:, 1]
+    a = np.column_stack([x, y, np.ones_like(x)])
+    (c0, c1, _), *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    best: tuple[np.ndarray, float, float, float] | None = None
+    for c in (np.array([c0 / 2.0, c1 / 2.0]), np.asarray(centre, np.float64)):
+        p = np.array([c[0], c[1], np.median(np.hypot(x - c[0], y - c[1])), 0.0])
+        for _ in range(15):
+            dx, dy = x - p[0], y - p[1]
+            d = np.maximum(np.hypot(dx, dy), 1e-9)
+            r = d - (p[2] + p[3] * h)  # (N,) distance off the cone, along the table
+            jac = np.column_stack([-dx / d, -dy / d, -np.ones_like(d), -h])  # (N, 4)
+            w = 1.0 / np.sqrt(1.0 + (r / 0.003) ** 2)  # soft L1 at 3 mm
+            jw = jac * w[:, None]
+            p = p - np.linalg.solve(jw.T @ jac + 1e-12 * np.eye(4), jw.T @ r)
+        residual = float(np.median(np.abs(np.hypot(x - p[0], y - p[1]) - (p[2] + p[3] * h))))
+        if best is None or residual < best[3]:
+            best = (p[:2].copy(), float(p[2]), float(p[3]), residual)
+    assert best is not None
+    return best
+
+
+def _cover(xy: np.ndarray, centre: np.ndarray) -> float:
+    """The angle (radians) of the smallest sector about ``centre`` (2,) that holds ``xy``
+    (N, 2)."""
+    around = np.sort(np.arctan2(xy[:, 1] - centre[1], xy[:, 0] - centre[0]))
+    gaps = np.diff(np.concatenate([around, around[:1] + 2.0 * np.pi]))
+    return float(2.0 * np.pi - gaps.max())
+
+
+def stands_in(
+    inner: int,
+    wall: int,
+    xy: dict[int, np.ndarray],
+    hs: dict[int, np.ndarray],
+    config: MergeConfig,
+) -> bool:
+    """Does ``inner`` stand in an open round container of which ``wall`` is seen? It does when
+    it rises ``contained_rise_m`` above the wall's top (95th percentiles); the wall lies on an
+    upright cone (round_wall: a radius of at most max_round_radius_m, its points within
+    contained_fit of that radius of it, around contained_cover_deg of its axis) and shows its
+    inside (contained_far_share of it beyond the axis, seen from the camera); and what of
+    ``inner`` rises over the rim stands contained_gap_m inside it (footprint_share of those
+    points). Why: a shaker standing in a bowl (tabletop_02) is the bowl's colour in
+    chromaticity (a dark print, 0.009-0.032 from the bowl's inner walls), and the bowl's back
+    wall joined it by colour: the shaker's cloud was then 105 mm wide and no category's, and
+    the bowl lost its wall. A container's own parts end at one rim; a bottle's neck stands
+    within its body, which shows only its near side (0.01-0.06 of it beyond the axis on the
+    synthetic tables of tests/test_segmentation, 0.77-0.86 for the bowl's inner walls)."""
+    if len(hs[inner]) < 10 or len(hs[wall]) < 10:
+        return False
+    rise = np.percentile(hs[inner], 95) - np.percentile(hs[wall], 95)
+    if rise < config.contained_rise_m:
+        return False
+    top = hs[inner] >= np.percentile(hs[inner], 80)
+    centre = np.median(xy[inner][top], axis=0)
+    # first, cheaply: a wall around it spans a good part of a turn about its top's centre
+    # (tabletop_02's bowl walls 91-103 degrees about the shaker, off the bowl's axis)
+    if _cover(xy[wall], centre) < np.radians(config.contained_cover_deg) / 1.5:
+        return False
+    axis, radius, widening, residual = round_wall(xy[wall], hs[wall], centre)
+    if not 0.0 < radius <= config.max_round_radius_m or residual > config.contained_fit * radius:
+        return False
+    if _cover(xy[wall], axis) < np.radians(config.contained_cover_deg):
+        return False
+    # an open container shows its inside: the far side of its wall, seen over the near rim
+    # (a bottle's body, whose neck stands within it, shows only its near side). The camera
+    # stands over planar (0, 0): the planar positions are its frame's points along the table
+    towards = -axis / max(float(np.linalg.norm(axis)), 1e-9)  # (2,) from the axis to it
+    if np.mean((xy[wall] - axis) @ towards < 0.0) < config.contained_far_share:
+        return False
+    # what rises over the rim stands well inside it: a mug's own body, over an inner wall
+    # seen below its rim, is the wall's thickness outside that wall's cone
+    rim = np.percentile(hs[wall], 95)
+    over = xy[inner][hs[inner] > rim]
+    if len(over) < 10:
+        return False
+    rim_radius = radius + widening * (rim - hs[wall].mean())
+    apart = np.hypot(over[:, 0] - axis[0], over[:, 1] - axis[1])
+    return bool(np.mean(apart <= rim_radius - config.contained_gap_m) >= config.footprint_share)
+
+
+def _container_walls(
+    walls: dict[int, set[int]],
+    areas: np.ndarray,
+    chroma: dict[int, np.ndarray],
+    hs: dict[int, np.ndarray],
+    config: MergeConfig,
+) -> list[tuple[float, int, int]]:
+    """Merge candidates (priority, part, whole) for the wall pieces of one container that an
+    object standing in it (``walls``: each such object's walls, see stands_in) parts: of one
+    colour and ending at one rim (95th-percentile heights within contained_top_m)."""
+    out = []
+    for pieces in walls.values():
+        ordered = sorted(pieces)
+        for i, a in enumerate(ordered):
+            for b in ordered[i + 1 :]:
+                if np.linalg.norm(chroma[a] - chroma[b]) > config.max_colour_distance:
+                    continue
+                if (
+                    abs(np.percentile(hs[a], 95) - np.percentile(hs[b], 95))
+                    > config.contained_top_m
+                ):
+                    continue
+                part, whole = (a, b) if areas[a] <= areas[b] else (b, a)
+                out.append((1.0, part, whole))
+    return out
+
+
 def merge_parts(
     labels: np.ndarray,
     color: np.ndarray,
@@ -347,6 +478,16 @@ def merge_parts(
     px2 = small / config.min_object_px  # the image's pixel count over 640x480's
     with np.errstate(invalid="ignore"):
         low = (height < config.base_height_m) & over_table
+    # stands_in of a pair, kept while neither region changes (a merge changes the whole's
+    # area): most pairs are asked again each round
+    known: dict[tuple[int, int, int, int], bool] = {}
+
+    def inside(inner: int, wall: int) -> bool:
+        key = (inner, wall, int(areas[inner]), int(areas[wall]))
+        if key not in known:
+            known[key] = stands_in(inner, wall, xy, hs, config)
+        return known[key]
+
     # rounds: every region joins at most one other per round, best candidates first, so a
     # frame with hundreds of pieces takes a few rounds, not one pass per merge
     while True:
@@ -369,10 +510,17 @@ def merge_parts(
             ok = np.isfinite(hk)
             hs[k], xy[k] = hk[ok][::4], pk[ok][::4]  # every fourth pixel is plenty
         candidates: list[tuple[float, int, int]] = []  # (priority, part, whole)
+        walls: dict[int, set[int]] = {}  # an object standing in a container: its walls seen
         for (a, b), border in adj.items():
             part, whole = (a, b) if areas[a] <= areas[b] else (b, a)
             if areas[part] < small:
                 prio = 2.0 + border / 1e6  # a piece: to its longest-bordering neighbour
+            elif inside(part, whole):
+                walls.setdefault(part, set()).add(whole)
+                continue
+            elif inside(whole, part):
+                walls.setdefault(whole, set()).add(part)
+                continue
             elif border >= outline[part] * (
                 config.part_border_fraction
                 if areas[part] <= config.part_fraction * areas[whole]
@@ -411,6 +559,7 @@ def merge_parts(
             else:
                 continue
             candidates.append((prio, part, whole))
+        candidates += _container_walls(walls, areas, chroma, hs, config)
         if not candidates:
             break
         relabel = np.arange(len(areas))

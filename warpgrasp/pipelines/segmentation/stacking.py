@@ -5,7 +5,11 @@ as one region. What gives them away is the lower object's top: seen from above, 
 face shows as many pixels at one height (a peak in the region's height histogram), and above
 that height the region goes on for a few centimetres more. One object has either no such face
 part-way up (a bottle's or a drill's sides change gradually) or nothing rising far above its
-top face (a box, a mug's rim, a brick's studs)."""
+top face (a box, a mug's rim, a brick's studs).
+
+Objects standing in others (a shaker in a bowl) are kept apart by the merging stage
+(merging.stands_in); what the regions grown around such an object took of its container (the
+floor around its foot, the wall behind it) is given back here (``trim_contained``)."""
 
 from __future__ import annotations
 
@@ -14,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .merging import inside_footprint
+from .merging import MergeConfig, adjacency, inside_footprint, stands_in
 
 
 @dataclass(frozen=True)
@@ -112,4 +116,50 @@ def split_stacked(
         sub = out[box]
         sub[region & upper] = nxt
         nxt += 1
+    return out
+
+
+def trim_contained(
+    labels: np.ndarray,
+    height: np.ndarray,
+    planar: np.ndarray,
+    config: MergeConfig = MergeConfig(),
+    margin_m: float = 0.005,
+) -> np.ndarray:
+    """Labels (H, W) with each region that stands in a round container (merging.stands_in, of
+    a region it touches) cut to its own footprint: the footprint on the table of its pixels
+    that rise clear of the container's rim (grown by ``margin_m``) holds the object, the rest
+    of the region is the container's. Why: the regions grow to touch their neighbours, and a
+    shaker standing in a bowl (tabletop_02) took in the bowl's floor around its foot and the
+    back wall behind its top: 79 mm wide where it is 40."""
+    out = labels.copy()
+    pairs = adjacency(labels)
+    if not pairs:
+        return out
+    boxes = ndimage.find_objects(labels)
+    xy: dict[int, np.ndarray] = {}
+    hs: dict[int, np.ndarray] = {}
+    for k in {k for pair in pairs for k in pair}:
+        box = boxes[k - 1]
+        region = labels[box] == k
+        hk, pk = height[box][region], planar[box][region]
+        ok = np.isfinite(hk)
+        hs[k], xy[k] = hk[ok][::4], pk[ok][::4]
+    for a, b in pairs:
+        for inner, wall in ((a, b), (b, a)):
+            if not stands_in(inner, wall, xy, hs, config):
+                continue
+            rim = float(np.percentile(hs[wall], 95))
+            box = boxes[inner - 1]
+            region = out[box] == inner
+            h, pl = height[box], planar[box]
+            with np.errstate(invalid="ignore"):
+                clear = region & (h > rim + config.contained_rise_m / 2)
+            if clear.sum() < 10:
+                continue
+            known = region & np.isfinite(h)
+            keep = inside_footprint(pl[known], pl[clear], margin_m)
+            given = np.zeros_like(region)
+            given[known] = ~keep
+            out[box][given] = wall
     return out
