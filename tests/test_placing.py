@@ -400,6 +400,33 @@ def test_a_contact_kept_to_its_reach_judges_as_the_whole_surfaces(seed, sunk, re
     assert np.linalg.norm(kept.separate()) <= reach + 1e-9
 
 
+@settings(max_examples=30, deadline=None)
+@_SUNK_BLOCKS_AND_REACHES
+def test_a_contact_kept_to_a_sweep_along_an_axis_judges_as_the_whole_surfaces(seed, sunk, reach):
+    """A contact built with ``reach_m`` and ``along`` keeps only the points that can meet as
+    the child moves that way, up to the reach: at every such offset the same penetration and
+    the same lift as the whole surfaces give, from fewer points than the reach all round
+    keeps; an offset off that line, or against it, is refused with an error that says so."""
+    rng, block, slab = _block_sunk_in_a_slab(seed, sunk)
+    axis = np.array([0.0, 0.0, 1.0]) + rng.uniform(-0.3, 0.3, 3)  # about up, off the grid
+    axis /= np.linalg.norm(axis)
+    whole = Contact(block, slab)
+    round_ = Contact(block, slab, reach_m=reach)
+    kept = Contact(block, slab, reach_m=reach, along=axis)
+    assert len(kept.parent.points) < len(round_.parent.points)
+    for d in [0.0, *rng.uniform(0.0, reach, 5), reach]:
+        assert kept.penetration_m(axis * d) == whole.penetration_m(axis * d)
+    assert np.array_equal(
+        kept.separate(along=axis, longest_m=reach), whole.separate(along=axis, longest_m=reach)
+    )
+    with pytest.raises(ValueError, match="along"):
+        kept.penetration_m(axis * reach / 2 + np.array([0.001, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="along"):
+        kept.penetration_m(-axis * reach / 2)
+    with pytest.raises(ValueError, match="along"):
+        kept.separate(along=np.array([1.0, 0.0, 0.0]), longest_m=reach / 2)
+
+
 def test_a_child_already_clear_is_not_moved():
     """Nothing to clear along the axis: no lift at all (the search would answer its first
     quarter-millimetre step)."""

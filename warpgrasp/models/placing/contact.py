@@ -199,17 +199,38 @@ class Contact:
     (NEAR_SURFACE_M + EDGE_SLACK_M): exact, as a point outside it is never within
     NEAR_SURFACE_M of the other surface nor among a judged point's neighbours there, and the
     trees and cells are built on the part where the objects meet (a mug on its tree: 27% of
-    the tree's points, its branch and upper post; a bowl on a mug: 57-65% of each, measured)."""
+    the tree's points, its branch and upper post; a bowl on a mug: 57-65% of each, measured).
+    With ``along`` (3,) as well, only offsets along that direction, from 0 to the reach, are
+    asked for (a lift out along an axis), and the boxes grow along it alone, on the side it
+    sweeps: a bowl lifted off its mug keeps 20-30% of what the reach all round kept, a bottle
+    lifted out of its box 2-60% of the box (measured on the bench's clean trials)."""
 
-    def __init__(self, child: Surface, parent: Surface, reach_m: float | None = None):
+    def __init__(
+        self,
+        child: Surface,
+        parent: Surface,
+        reach_m: float | None = None,
+        along: np.ndarray | None = None,
+    ):
         child, parent = child.thinned(), parent.thinned()
         self.reach_m = reach_m
+        self.along = (
+            None if along is None else np.asarray(along, np.float64) / np.linalg.norm(along)
+        )
         if reach_m is not None and len(child.points) and len(parent.points):
-            grow = reach_m + NEAR_SURFACE_M + EDGE_SLACK_M
+            near = NEAR_SURFACE_M + EDGE_SLACK_M
+            if self.along is None:
+                ahead = behind = np.full(3, reach_m)  # (3,) any way, as far as the reach
+            else:  # the child moves by d * along, d in [0, reach]: per axis, one side only
+                sweep = self.along * reach_m
+                ahead, behind = np.maximum(sweep, 0.0), np.maximum(-sweep, 0.0)
             (clo, chi), (plo, phi) = bounds(child.points), bounds(parent.points)
+            # a child point p is near the parent at some offset t when p + t is in the parent's
+            # box (grown by near): p in that box less the sweep; a parent point, in the
+            # child's box plus it
             child, parent = (
-                child.within(plo - grow, phi + grow),
-                parent.within(clo - grow, chi + grow),
+                child.within(plo - near - ahead, phi + near + behind),
+                parent.within(clo - near - behind, chi + near + ahead),
             )
         if len(child.points) == 0 or len(parent.points) == 0:  # too far apart to meet
             child = parent = Surface(np.zeros((0, 3)), np.zeros((0, 3)))
@@ -226,12 +247,24 @@ class Contact:
         )
         self._penetration: dict[bytes, float] = {}  # by offset: a search asks some twice
 
-    def _within_reach(self, offset: np.ndarray, beyond: float = 0.0) -> None:
+    def _within_reach(
+        self, offset: np.ndarray, beyond: float = 0.0, direction: np.ndarray | None = None
+    ) -> None:
+        """Refuse an offset (3,), or a sweep ``beyond`` metres on from it along ``direction``,
+        that this contact's points do not cover."""
         if self.reach_m is not None and np.linalg.norm(offset) + beyond > self.reach_m + 1e-9:
             raise ValueError(
                 f"offset {np.linalg.norm(offset) + beyond:.4f} m is past this contact's reach "
                 f"({self.reach_m} m): build it with a longer reach_m"
             )
+        if self.along is not None:
+            across = offset - (offset @ self.along) * self.along
+            turned = direction is not None and beyond > 0 and direction @ self.along < 1 - 1e-9
+            if np.linalg.norm(across) > 1e-9 or offset @ self.along < -1e-9 or turned:
+                raise ValueError(
+                    "this contact was built for offsets along "
+                    f"{np.round(self.along, 4).tolist()} only: build it without along"
+                )
 
     def depths(self, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances of the moved child's points in the parent (C,) and of the parent's
@@ -325,7 +358,7 @@ class Contact:
         point inside needs its depth over its normal's share of the direction): bisecting all
         of ``longest`` took eight overlap checks; from the guess, the two sunk bowls of the
         bench's first clean trials took 6 and 7, two sunk bottles 5 and 11 (a guess short)."""
-        self._within_reach(offset, longest)
+        self._within_reach(offset, longest, direction)
         sweep = self._in_reach(offset, longest)
 
         def clear(d: float) -> bool:

@@ -154,7 +154,7 @@ def predict_placement(
         # only the overlap where it was threaded is asked for (it is reported)
         contact = Contact(child_surface, parent_surface, reach_m=float(np.linalg.norm(offset)))
     elif refine:
-        contact = Contact(child_surface, parent_surface, reach_m=CONTACT_REACH_M)
+        contact = Contact(child_surface, parent_surface, CONTACT_REACH_M, along=pred.axis)
         # a child put on the parent's axis is lifted out along it: moved across, it leaves the
         # axis it was put on (a bowl centred on a mug was pushed 5-20 mm sideways off the rim).
         # Searched past REFINE_MAX_M, so that a lift that does not clear is left undone below
