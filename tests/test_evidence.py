@@ -16,7 +16,7 @@ from warpgrasp.pipelines.evidence import (
     observed_size,
     round_footprint_ruled_out,
 )
-from warpgrasp.pipelines.shape import ShapeStage
+from warpgrasp.pipelines.shape import ShapeStage, ruled_out_by_shape
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -142,3 +142,105 @@ def test_an_outline_bordered_by_a_nearer_object_or_the_image_edge_is_not_the_obj
     edge = np.zeros_like(mask)
     edge[440:480, 300:360] = True  # cut by the image's bottom edge
     assert hidden_share(_frame_with(depth), edge, pts) > 0.15
+
+
+def _plane_depth_m(plane, above_m: float = 0.0) -> np.ndarray:
+    """(480, 640) depth in metres of the surface ``above_m`` over ``plane``, per pixel."""
+    from warpgrasp.synthetic import D435_640 as cam
+
+    v, u = np.mgrid[0:480, 0:640]
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1)
+    return -(plane.offset - above_m) / (rays @ plane.normal)
+
+
+def _table_seen_from_above(bar_mm: float = 15.0, elevation_deg: float = 25.0):
+    """A table seen from ``elevation_deg`` above, 1 m away at the image centre (as tabletop_07,
+    REAL), with a bar lying on it along the view (150 x 20 px, ``bar_mm`` tall): the depth
+    (mm), the bar's mask, its points (camera frame, metres) and the table's plane."""
+    from warpgrasp.pipelines.tabletop import SupportPlane
+    from warpgrasp.synthetic import D435_640 as cam
+
+    e = np.radians(elevation_deg)
+    normal = np.array([0.0, -np.cos(e), -np.sin(e)])  # up: towards the camera and image up
+    offset = float(np.sin(e))  # the centre ray meets the table at z = 1 m
+    v, u = np.mgrid[0:480, 0:640]
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1)
+    along = rays @ normal  # (H, W)
+    table_z = -offset / along
+    mask = np.zeros((480, 640), bool)
+    mask[200:350, 310:330] = True
+    bar_z = -(offset - bar_mm / 1000.0) / along  # its top, bar_mm above the table
+    depth_m = np.where(mask, bar_z, table_z)
+    pts = rays[mask] * depth_m[mask][:, None]
+    plane = SupportPlane(normal, float(offset), inliers=int((~mask).sum()))
+    return np.round(depth_m * 1000).astype(np.uint16), mask, pts, plane
+
+
+def test_the_table_in_front_of_an_object_lying_on_it_hides_none_of_its_outline() -> None:
+    from warpgrasp.pipelines.clouds import hidden_share, on_table
+
+    depth, mask, pts, plane = _table_seen_from_above()
+    frame = _frame_with(depth)
+    v, u = np.mgrid[0:480, 0:640]
+    table = on_table(frame, plane, v, u, frame.depth_m)
+    assert table[~mask].mean() > 0.99 and not table[mask].any()  # the 15 mm bar is no table
+    assert hidden_share(frame, mask, pts, plane=plane) == 0.0
+    # a 5 mm bar seen from 15 degrees: the table just below its near end is more than 1 cm
+    # nearer than its near side (the 5th percentile of its depth), and without the plane it
+    # was taken for an occluder (measured 0.065 of the outline)
+    depth, mask, pts, plane = _table_seen_from_above(bar_mm=5.0, elevation_deg=15.0)
+    frame = _frame_with(depth)
+    assert hidden_share(frame, mask, pts) > 0.03
+    assert hidden_share(frame, mask, pts, plane=plane) == 0.0
+    assert hidden_share(frame, mask, pts, plane=plane) == 0.0
+    # a real occluder, 5 cm above the table in front of the bar, still hides its near end
+    nearer = depth.copy()
+    block = np.zeros_like(mask)
+    block[352:380, 290:350] = True
+    nearer[block] = np.round(_plane_depth_m(plane, 0.05)[block] * 1000).astype(np.uint16)
+    assert hidden_share(_frame_with(nearer), mask, pts, plane=plane) > 0.05
+
+
+def test_a_fit_may_not_spread_over_the_table_in_front_of_an_object() -> None:
+    from warpgrasp.pipelines.clouds import free_space
+
+    depth, mask, pts, plane = _table_seen_from_above()
+    frame = _frame_with(depth)
+    in_front = (370, 320)  # (row, col): the table 20 px below the bar's near end
+    without = free_space(frame, mask, pts)
+    with_plane = free_space(frame, mask, pts, plane=plane)
+    row, col = in_front
+    assert without.dist_px[row - without.y0, col - without.x0] == 0.0  # allowed: "an occluder"
+    # forbidden: 20 px from the bar, less its 3 px dilation
+    assert with_plane.dist_px[row - with_plane.y0, col - with_plane.x0] >= 15.0
+    # the bar's own pixels are allowed either way
+    assert with_plane.dist_px[275 - with_plane.y0, 320 - with_plane.x0] == 0.0
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_real_markers_lying_on_the_table_are_in_full_view(shared_data) -> None:
+    """The markers lying alone on tabletop_06 and _07 (REAL): the table in front of them hid
+    11% and 25% of their outlines before it stopped counting as an occluder (measured); now
+    none, so their elongated footprints rule the round categories out (tabletop_06's first
+    was named a plate)."""
+    import json
+
+    from warpgrasp.frames import RGBDFrame
+    from warpgrasp.pipelines.clouds import hidden_share
+    from warpgrasp.pipelines.perception import Perception
+
+    ann = json.loads((shared_data / "annotations.json").read_text())
+    perception = Perception()
+    before = []
+    for name in ("tabletop_06", "tabletop_07"):
+        frame = RGBDFrame.load(shared_data / "frames" / name)
+        seen = perception(frame)
+        for o in (o for o in ann[name] if o["what"] == "marker lying"):
+            x, y = o["xy"]
+            obj = next(c for c in seen.objects if c.mask[y, x])
+            assert obj.hidden <= 0.02, (name, o["xy"], obj.hidden)
+            before.append(hidden_share(frame, obj.mask, obj.points))  # without the plane
+            if name == "tabletop_06" and o["xy"] == [160, 215]:
+                assert "plate" in ruled_out_by_shape(obj, seen.plane.normal, seen.plane.offset)
+    assert sorted(before)[-2] > 0.08, before  # two of the three were "hidden" without it

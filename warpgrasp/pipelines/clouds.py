@@ -5,6 +5,7 @@ outlier removal."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
@@ -13,6 +14,13 @@ from ..frames import CameraIntrinsics, RGBDFrame
 from ..models.clustering import dbscan_labels
 from ..models.shape.free_space import FreeSpace
 from .image_boxes import box_of
+
+if TYPE_CHECKING:
+    from .tabletop import SupportPlane
+
+# A pixel whose depth lies this close to the support plane shows the table, and the table hides
+# nothing of what stands on it: its ray met nothing above the table before it (see on_table)
+TABLE_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -187,6 +195,21 @@ def clean_cloud(
     return draw[inl][: config.max_points]
 
 
+def on_table(
+    frame: RGBDFrame, plane: SupportPlane, rows: np.ndarray, cols: np.ndarray, depth: np.ndarray
+) -> np.ndarray:
+    """Which pixels (``rows``, ``cols``, their ``depth`` in metres; any equal shapes) show the
+    support plane itself: depth within ``TABLE_M`` of it. Such a pixel is no occluder, however
+    much nearer than an object it is: the table in front of an object lying on it is nearer
+    than the object's near side, yet the camera saw past everything above the table there."""
+    cam = frame.camera
+    x = (cols - cam.cx) * depth / cam.fx
+    y = (rows - cam.cy) * depth / cam.fy
+    n = plane.normal
+    height = x * n[0] + y * n[1] + depth * n[2] + plane.offset
+    return (depth > 0) & (np.abs(height) <= TABLE_M)
+
+
 def free_space(
     frame: RGBDFrame,
     mask: np.ndarray,
@@ -194,10 +217,18 @@ def free_space(
     margin_px: int = 40,
     dilate_px: int = 3,
     occluder_m: float = 0.01,
+    plane: SupportPlane | None = None,
 ) -> FreeSpace:
     """The :class:`FreeSpace` of an object seen under ``mask`` with clean ``points`` (P, 3).
     The mask is dilated by a few pixels (edge pixels lose depth); a pixel whose depth is more
-    than ``occluder_m`` nearer than the object's near side (5th percentile) may hide it."""
+    than ``occluder_m`` nearer than the object's near side (5th percentile) may hide it, unless
+    it shows the support ``plane`` (``on_table``).
+
+    Why the plane: the table in front of an object is nearer than the object's near side, and
+    was taken for an occluder, behind which a fit could spread unchecked: a marker lying on
+    tabletop_06 (REAL) was named a plate, the plate's disc over the table in front of it;
+    with the table no occluder, it is unknown (measured with this alone, and with
+    ``hidden_share``'s alone)."""
     h, w = mask.shape
     rows, cols = box_of(mask)
     # the crop may reach past the image: what the camera did not see is allowed
@@ -208,7 +239,11 @@ def free_space(
     near = float(np.percentile(points[:, 2], 5)) if len(points) else 0.0
     inside = ndimage.binary_dilation(mask[iy0:iy1, ix0:ix1], iterations=dilate_px)
     inside |= depth <= 0
-    inside |= depth < near - occluder_m
+    nearer = depth < near - occluder_m
+    if plane is not None:
+        rows_, cols_ = np.mgrid[iy0:iy1, ix0:ix1]
+        nearer &= ~on_table(frame, plane, rows_, cols_, depth)
+    inside |= nearer
     allowed = np.ones((y1 - y0, x1 - x0), dtype=bool)
     allowed[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0] = inside
     dist = ndimage.distance_transform_edt(~allowed).astype(np.float32)
@@ -217,12 +252,19 @@ def free_space(
 
 
 def hidden_share(
-    frame: RGBDFrame, mask: np.ndarray, points: np.ndarray, occluder_m: float = 0.01
+    frame: RGBDFrame,
+    mask: np.ndarray,
+    points: np.ndarray,
+    occluder_m: float = 0.01,
+    plane: SupportPlane | None = None,
 ) -> float:
     """How much of an object's outline is not its own (0: in full view): the share of a ring
     3-6 px outside its mask that lies off the image or whose depth is more than ``occluder_m``
-    nearer than the object's near side. There its silhouette is the image's edge or another
-    object's, so its footprint is not the object's."""
+    nearer than the object's near side, and is not the support ``plane`` (``on_table``). There
+    its silhouette is the image's edge or another object's, so its footprint is not the
+    object's. (Without the plane, the table in front of the markers lying on tabletop_06 and
+    _07, REAL, made 11% and 25% of their outlines "hidden" (0% with it), so that their
+    elongated footprints were not judged.)"""
     pad = 8
     rows, cols = box_of(mask)
     y0, x0 = rows.start - pad, cols.start - pad  # may reach off the image
@@ -236,7 +278,10 @@ def hidden_share(
     on = (ry >= 0) & (ry < h) & (rx >= 0) & (rx < w)
     depth = frame.depth_m[ry[on], rx[on]]
     near = float(np.percentile(points[:, 2], 5)) if len(points) else 0.0
-    hidden = int((~on).sum()) + int(((depth > 0) & (depth < near - occluder_m)).sum())
+    nearer = (depth > 0) & (depth < near - occluder_m)
+    if plane is not None:
+        nearer &= ~on_table(frame, plane, ry[on], rx[on], depth)
+    hidden = int((~on).sum()) + int(nearer.sum())
     return hidden / max(1, len(ry))
 
 
@@ -280,9 +325,12 @@ def mask_to_cloud(
     label: str = "unknown",
     score: float = 1.0,
     usable: np.ndarray | None = None,
+    plane: SupportPlane | None = None,
 ) -> ObjectCloud | None:
     """The clean cloud under ``mask`` (H, W) bool, or None when too little of it survives.
-    ``usable``: :func:`usable_depth` of the frame, when the caller has it already."""
+    ``usable``: :func:`usable_depth` of the frame, when the caller has it already; ``plane``:
+    the support plane, where known (what its free space and hidden share may not count as
+    an occluder)."""
     if mask.shape != frame.depth.shape:
         raise ValueError(f"mask is {mask.shape}, frame is {frame.depth.shape}")
     if not mask.any():
@@ -305,6 +353,6 @@ def mask_to_cloud(
         box_xyxy=mask_box(mask),
         label=label,
         score=score,
-        free_space=free_space(frame, mask, pts),
-        hidden=hidden_share(frame, mask, pts),
+        free_space=free_space(frame, mask, pts, plane=plane),
+        hidden=hidden_share(frame, mask, pts, plane=plane),
     )

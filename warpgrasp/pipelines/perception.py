@@ -66,7 +66,7 @@ class Perception:
             timings["segment_ms"] = (time.perf_counter() - t0) * 1000
             plane = seg.plane
             usable = usable_depth(frame, self.cloud_config)
-            objects = self._clouds(frame, list(seg.masks), usable)
+            objects = self._clouds(frame, list(seg.masks), usable, plane=plane)
         else:
             plane = self._plane(frame)
             timings["plane_ms"] = (time.perf_counter() - t0) * 1000
@@ -91,6 +91,7 @@ class Perception:
                 usable,
                 [str(x) for x in dets.labels],
                 [float(x) for x in dets.scores],
+                plane=plane,
             )
         timings["clouds_ms"] = (time.perf_counter() - t0) * 1000 - sum(timings.values())
         objects.sort(key=lambda o: -o.score * o.num_points)
@@ -105,6 +106,7 @@ class Perception:
         usable: np.ndarray,
         labels: list[str] | None = None,
         scores: list[float] | None = None,
+        plane: SupportPlane | None = None,
     ) -> list[ObjectCloud]:
         """Each mask's clean cloud (those with too few points left out), on ``cloud_threads``
         threads: the KD-trees, DBSCAN and the distance transforms release the GIL. Each mask
@@ -117,7 +119,7 @@ class Perception:
         def one(k: int) -> ObjectCloud | None:
             rng = np.random.default_rng([0, k])
             return mask_to_cloud(
-                frame, masks[k], self.cloud_config, rng, labels[k], scores[k], usable
+                frame, masks[k], self.cloud_config, rng, labels[k], scores[k], usable, plane
             )
 
         if self.cloud_threads <= 1 or len(masks) <= 1:
