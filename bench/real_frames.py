@@ -102,7 +102,10 @@ for each frame (default settings; seed 0). Named right: the label is one the ann
 a merged or missed object counts as wrong. Grasped: at least one feasible grasp. Too wide: no
 grasp, and `no_grasp_reason` says the object is wider than the 85 mm stroke at every angle.
 Score >= 0.5: of the objects scored at least 0.5, how many are named right (the issue's
-calibration target is 90%). "without shape cues": the same pipeline with
+calibration target is 90%). Out of category: the annotations with `out` (a drill, markers,
+lego bricks, toys), named as accepted: "unknown" or a name the annotation accepts (a lego
+brick may be a box), alone in its mask (the issue asks for all of them). "without shape
+cues": the same pipeline with
 `NamingConfig.shape_cues=False` (no open-top or footprint cue; the size priors stay), same run.
 
 {naming}
@@ -118,15 +121,18 @@ def naming_table(ann: dict) -> str:
             from dataclasses import replace
 
             pipeline.shapes.naming = replace(pipeline.shapes.naming, shape_cues=False)
-        total = np.zeros(6, dtype=int)  # objects, named, grasped, too wide, scored>=.5, right
+        # objects, named, grasped, too wide, scored>=.5, right; out of category, named as accepted
+        total = np.zeros(8, dtype=int)
         for name, objs in ann.items():
             frame = RGBDFrame.load(SHARED_DATA / "frames" / name)
             res = pipeline.predict(frame, PredictOptions(include_mask=True, mesh_format="none"))
             masks = [o.mask.decode() for o in res.objects if o.mask is not None]
             s = score_points(masks, [tuple(o["xy"]) for o in objs])
-            counts = np.zeros(6, dtype=int)
+            counts = np.zeros(8, dtype=int)
             for j, g in enumerate(objs):
-                if g.get("out"):
+                if g.get("out"):  # "unknown" or a name the annotation accepts; merged: wrong
+                    counts[6] += 1
+                    counts[7] += j in s.alone_ids and res.objects[s.owner[j]].label in g["ok"]
                     continue
                 counts[0] += 1
                 if j not in s.alone_ids:
@@ -140,7 +146,9 @@ def naming_table(ann: dict) -> str:
                     counts[4] += 1
                     counts[5] += right
             total += counts
-            rows.append([variant, name, *counts[:4], f"{counts[5]}/{counts[4]}"])
+            rows.append(
+                [variant, name, *counts[:4], f"{counts[5]}/{counts[4]}", f"{counts[7]}/{counts[6]}"]
+            )
         pct = 100 * total[1] / max(1, total[0])
         rows.append(
             [
@@ -151,6 +159,7 @@ def naming_table(ann: dict) -> str:
                 f"{total[2]} ({100 * total[2] / max(1, total[0]):.0f}%)",
                 total[3],
                 f"{total[5]}/{total[4]}",
+                f"{total[7]}/{total[6]}",
             ]
         )
     return table(
@@ -162,6 +171,7 @@ def naming_table(ann: dict) -> str:
             "grasped",
             "too wide",
             "right at score >= 0.5",
+            "out of category, named as accepted",
         ],
         rows,
     )
