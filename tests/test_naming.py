@@ -37,7 +37,9 @@ class ScriptedFits:
         self.script = script
         self.calls: list[tuple[str, str]] = []
 
-    def __call__(self, fitters, clouds, up, config, init=None, free_space=None, rivals=None):
+    def __call__(
+        self, fitters, clouds, up, config, init=None, free_space=None, rivals=None, support=None
+    ):
         if init is not None:
             kind = "refine"
         elif config.race_ratio is not None:  # only the naming's quick fits race

@@ -21,6 +21,11 @@ if TYPE_CHECKING:
 # A pixel whose depth lies this close to the support plane shows the table, and the table hides
 # nothing of what stands on it: its ray met nothing above the table before it (see on_table)
 TABLE_M = 0.01
+# An object with this many points within BASE_M of the support plane is seen resting on it (its
+# fit's lowest point is held to the plane): the segmenters keep what is over 6 mm, a D435's
+# noise at a metre is a few mm, and nothing standing on another object reaches this low
+BASE_M = 0.02
+BASE_POINTS = 10
 
 
 @dataclass(frozen=True)
@@ -297,6 +302,7 @@ class ObjectCloud:
     score: float = 1.0
     free_space: FreeSpace | None = None
     hidden: float = 0.0  # share of its outline that something nearer borders (hidden_share)
+    rests_on: SupportPlane | None = None  # the plane its base is seen on (see resting_on)
 
     @property
     def num_points(self) -> int:
@@ -355,4 +361,12 @@ def mask_to_cloud(
         score=score,
         free_space=free_space(frame, mask, pts, plane=plane),
         hidden=hidden_share(frame, mask, pts, plane=plane),
+        rests_on=plane if plane is not None and resting_on(pts, plane) else None,
     )
+
+
+def resting_on(points: np.ndarray, plane: SupportPlane) -> bool:
+    """Is the object of ``points`` (P, 3) seen resting on ``plane``: some of its points (its
+    base) within ``BASE_M`` of it? Not one standing on another object, nor one whose base is
+    hidden (behind another, below the image's edge): what is not seen is not assumed."""
+    return int((plane.height(points) <= BASE_M).sum()) >= BASE_POINTS

@@ -22,6 +22,7 @@ from ..models.grasping.demonstration import (
 from ..models.grasping.gripper import GRIPPERS
 from ..models.shape.inference import Mode
 from .predict import Pipeline
+from .shape import support_of
 
 
 class _Saved(Protocol):
@@ -161,16 +162,15 @@ def record_demonstration(
     fitter = pipeline.shapes.fitters[cat]
     # fitted as /predict fits it (with the frame's free space), so that the demonstration is
     # recorded on the shape the predictions will warp it from
-    fit = fitter.fit(obj.points, up, replace(pipeline.shapes.fit_config, mode=mode), obj.free_space)
+    config = replace(pipeline.shapes.fit_config, mode=mode)
+    fit = fitter.fit(obj.points, up, config, obj.free_space, support_of(obj))
     if up is not None:  # its yaw settled as /predict settles it (a mug's handle)
         fit = pipeline.shapes.settle_yaw(cat, fit, obj, up)
     g = known[gripper]
     demo = make_demonstration(name, cat, g, pose, fit.completed, fit.pose, fit.latent, fit.scale)
     # the paper's check of a demonstration: predict it back from a second, independent fit of
     # the same object; a demonstration that does not predict itself is ranked lower
-    refit = fitter.fit(
-        obj.points, up, replace(pipeline.shapes.fit_config, mode=mode, seed=1), obj.free_space
-    )
+    refit = fitter.fit(obj.points, up, replace(config, seed=1), obj.free_space, support_of(obj))
     if up is not None:
         refit = pipeline.shapes.settle_yaw(cat, refit, obj, up, seed=1)
     back = transfer(demo, refit.completed, g)

@@ -176,6 +176,12 @@ class ShapedObject:
     box_extents: np.ndarray | None = None
 
 
+def support_of(obj: ObjectCloud) -> float | None:
+    """The offset of the support plane ``obj`` is seen resting on (its fit stands there), or
+    None (it stands on another object, or its base is hidden)."""
+    return None if obj.rests_on is None else obj.rests_on.offset
+
+
 def ruled_out_by_shape(
     obj: ObjectCloud, up: np.ndarray, plane_offset: float | None
 ) -> frozenset[str]:
@@ -294,6 +300,7 @@ class ShapeStage:
                 [init[j] for j in mine] if warm else None,
                 [objects[i].free_space for i, _ in mine],
                 rivals=[i for i, _ in mine],  # the categories tried on one object race
+                support=[support_of(objects[i]) for i, _ in mine],
             )
             out.update(zip(mine, fits, strict=True))
         return out
@@ -332,6 +339,7 @@ class ShapeStage:
             replace(self.naming.sweep_fit, mode="upright", seed=refine.seed),
             [f for _, _, f in starts],
             [objects[i].free_space for i, _, _ in starts],
+            support=[support_of(objects[i]) for i, _, _ in starts],
         )
         moved = []  # (object, category, its fit, the short fit from the best other yaw)
         for n, (i, cat, fit) in enumerate(jobs):
@@ -360,6 +368,7 @@ class ShapeStage:
             refine,
             [start for _, _, _, start in jobs],
             [objects[i].free_space for i, _, _, _ in jobs],
+            support=[support_of(objects[i]) for i, _, _, _ in jobs],
         )
         return {
             i: new

@@ -74,6 +74,11 @@ class FitConfig:
     # weight of the mean squared reach of model points into the frame's free space (clouds that
     # come with one, see FreeSpace): pins the hidden extent of what was seen past
     free_space_weight: float = 0.3
+    # weight of the squared gap between the support plane and the model's lowest point, for
+    # clouds seen resting on it (``fit_batch``'s ``support``): a box seen from above whose
+    # sides hide below its top was fitted floating (SYNTHETIC boxes scenes: 0 of 17 fitted
+    # from 77 mm up, their centres 41 mm off)
+    support_weight: float = 0.1
     # pairs that compete for one cloud (``fit_batch``'s ``rivals``): at each halving, a pair
     # whose best start's objective is this many times its cloud's best pair's stops there
     # (None: every pair runs to the end)
@@ -291,6 +296,14 @@ class _Points(NamedTuple):
     groups: list[tuple[int, int, torch.Tensor]]
 
 
+class _Support(NamedTuple):
+    """Where the clouds seen resting on the support plane have it."""
+
+    up: torch.Tensor  # (3,) the plane's normal, in the clouds' frame
+    floor: torch.Tensor  # (B,) per cloud, the plane's height along ``up`` in its centred frame,
+    # NaN where the cloud is not seen resting on it
+
+
 class _ModelStack:
     """One or more category models whose starts share every optimisation step (one step's
     dispatch costs about 2 ms on a CPU, as much as the arithmetic of a small batch: measured
@@ -392,10 +405,12 @@ def _loss(
     cfg: FitConfig,
     free: FreeSpaceBatch | None = None,
     centres: torch.Tensor | None = None,
+    support: _Support | None = None,
     backward: bool = True,
 ) -> torch.Tensor:
     """Per-start objective (S,) on each start's observed points and the model indices idx;
-    ``free`` with the clouds' ``centres`` (B, 3) adds the free-space term. With ``backward``,
+    ``free`` with the clouds' ``centres`` (B, 3) adds the free-space term, ``support`` the
+    support term. With ``backward``,
     its gradient is accumulated into the start parameters' ``.grad``.
 
     The gradient is written out (``_objective`` with respect to the model points, then
@@ -406,7 +421,7 @@ def _loss(
     index_select; the names the same on four draws of the annotated frames' clouds. Tests
     check the gradient against autograd's."""
     pts = stack.points(st, idx, cfg)
-    loss, grad_x = _objective(pts.x, st, cfg, free, centres)
+    loss, grad_x = _objective(pts.x, st, cfg, free, centres, support)
     if backward:
         stack.backward(st, pts, grad_x)
         z = st.params["z"]
@@ -421,6 +436,7 @@ def _objective(
     cfg: FitConfig,
     free: FreeSpaceBatch | None,
     centres: torch.Tensor | None,
+    support: _Support | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's objective per start (S,): observed -> nearest model point, size, latent
     prior, and the free-space reach, with its gradient with respect to the model points x
@@ -441,7 +457,23 @@ def _objective(
         reach, grad_reach = free.penalty_and_gradient(x + centres[st.owner][:, None, :], st.owner)
         out = out + cfg.free_space_weight * reach.mean(-1)
         grad.add_(grad_reach, alpha=cfg.free_space_weight / m)
+    if support is not None and cfg.support_weight > 0:
+        gap, low = support_gap(x, support.up, support.floor[st.owner])  # (S,), (S,)
+        out = out + cfg.support_weight * gap.square()
+        grad[rows, low] += (2.0 * cfg.support_weight) * gap[:, None] * support.up
     return out, grad
+
+
+def support_gap(
+    x: torch.Tensor, up: torch.Tensor, floor: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """How far each start's lowest model point along ``up`` (3,), the support plane's normal
+    (x (S, M, 3) in its cloud's centred frame) is above its ``floor`` (S,), the plane's height
+    there (NaN: the cloud is not seen resting on the plane, gap 0); and that point's index.
+    Signed: a fit sunk into the table is as wrong as one floating."""
+    low_z, low = (x @ up).min(-1)
+    gap = torch.where(torch.isfinite(floor), low_z - floor, torch.zeros_like(low_z))
+    return gap, low
 
 
 def round_scale_tie(up_axis: np.ndarray) -> np.ndarray | None:
@@ -571,11 +603,15 @@ class ShapeFitter:
         up: np.ndarray | None = None,
         config: FitConfig | None = None,
         free_space: FreeSpace | None = None,
+        support: float | None = None,
     ) -> ShapeFit:
         """Fit the model to ``cloud`` (K, 3) metres. ``up``: the support-plane normal in the
         cloud's frame (needed for upright mode, used by hemisphere mode); ``free_space``: where
-        the frame the cloud came from shows the object is not."""
-        return fit_batch([self], [cloud], up, config or self.config, free_space=[free_space])[0]
+        the frame the cloud came from shows the object is not; ``support``: the support
+        plane's offset, where the cloud is seen resting on it (see ``fit_batch``)."""
+        return fit_batch(
+            [self], [cloud], up, config or self.config, free_space=[free_space], support=[support]
+        )[0]
 
     def fit_many(
         self,
@@ -599,6 +635,7 @@ def fit_batch(
     init: list[ShapeFit] | None = None,
     free_space: list[FreeSpace | None] | None = None,
     rivals: list[int] | None = None,
+    support: list[float | None] | None = None,
 ) -> list[ShapeFit]:
     """Fit ``fitters[i]``'s model to ``clouds[i]`` for every i, all in one optimisation: the
     same result per pair as fitting it alone, at a fraction of the dispatch cost when the pairs
@@ -608,7 +645,9 @@ def fit_batch(
     ``free_space``: per pair, where the frame shows the cloud's object cannot be (or None).
     ``rivals``: per pair, the id of the cloud it competes for; with ``config.race_ratio``, a
     pair far behind its rivals at a halving stops there and returns its fit so far (naming
-    needs the winner's fit, not how badly the losers lose)."""
+    needs the winner's fit, not how badly the losers lose).
+    ``support``: per pair, the support plane's offset d (up · x + d = 0, ``up`` its normal)
+    where the cloud is seen resting on it, else None: its fit's lowest point is held to it."""
     cfg = config
     if len(fitters) != len(clouds):
         raise ValueError(f"{len(fitters)} fitters for {len(clouds)} clouds")
@@ -622,6 +661,10 @@ def fit_batch(
         raise ValueError(f"free_space has {len(free_space)} entries for {len(clouds)} clouds")
     if rivals is not None and len(rivals) != len(clouds):
         raise ValueError(f"rivals has {len(rivals)} entries for {len(clouds)} clouds")
+    if support is not None and len(support) != len(clouds):
+        raise ValueError(f"support has {len(support)} entries for {len(clouds)} clouds")
+    if support is not None and up is None and any(d is not None for d in support):
+        raise ValueError("support needs the up direction (the support plane's normal)")
     if config.race_ratio is not None and config.race_ratio <= 1.0:
         raise ValueError(f"race_ratio must be above 1, got {config.race_ratio}")
     if cfg.mode not in MODES:
@@ -637,6 +680,7 @@ def fit_batch(
             None if init is None else [init[i] for i in order],
             None if free_space is None else [free_space[i] for i in order],
             None if rivals is None else [rivals[i] for i in order],
+            None if support is None else [support[i] for i in order],
         )
         out: list[ShapeFit | None] = [None] * len(fits)
         for i, fit in zip(order, fits, strict=True):
@@ -695,7 +739,14 @@ def fit_batch(
     )
 
     free = FreeSpaceBatch(free_space, DTYPE) if free_space is not None else None
-    extra = (free, _tensor(np.stack(centres)))
+    floors = None
+    if support is not None and up is not None and any(d is not None for d in support):
+        up_n = np.asarray(up, dtype=np.float64)  # a unit normal, as the plane's offset is
+        floor = [
+            np.nan if d is None else -(up_n @ c + d) for d, c in zip(support, centres, strict=True)
+        ]
+        floors = _Support(_tensor(up_n), _tensor(np.array(floor)))
+    extra = (free, _tensor(np.stack(centres)), floors)
 
     def finish(jobs: list[tuple[int, list[int]]], rot: torch.Tensor, steps: int) -> list[ShapeFit]:
         """Each job's pair b's fit: of its candidate starts, the one with the lowest objective
@@ -717,6 +768,9 @@ def fit_batch(
                     + cfg.size_weight * np.max((pts_full**2).sum(1))
                     + cfg.latent_prior * np.mean(z**2)
                 )
+                if floors is not None and np.isfinite(float(floors.floor[b])):
+                    gap = np.min(pts_full @ floors.up.numpy()) - float(floors.floor[b])
+                    objective += cfg.support_weight * gap**2
                 scored.append((float(objective), s_i, float(d.mean())))
             loss_b, best, mean_d = min(scored)
             out.append(fit_of(b, best, loss_b, mean_d, full[(b, best)], rot, steps))
