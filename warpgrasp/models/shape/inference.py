@@ -75,10 +75,12 @@ class FitConfig:
     # come with one, see FreeSpace): pins the hidden extent of what was seen past
     free_space_weight: float = 0.3
     # weight of the squared gap between the support plane and the model's lowest point, for
-    # clouds seen resting on it (``fit_batch``'s ``support``): a box seen from above whose
-    # sides hide below its top was fitted floating (SYNTHETIC boxes scenes: 0 of 17 fitted
-    # from 77 mm up, their centres 41 mm off)
-    support_weight: float = 0.1
+    # clouds seen resting on it (``fit_batch``'s ``support``): a box seen from 55 degrees up,
+    # its sides shown only down to 6 mm over the table, was fitted 9-22 mm over it (SYNTHETIC,
+    # 6 rendered boxes; 2-6 mm at this weight). At 0.1 (0.2-1.9 mm) the simulated grasp bench
+    # on the REAL household meshes lost two grasps and a REAL frame's mug became a cup; at
+    # 0.03 neither
+    support_weight: float = 0.03
     # pairs that compete for one cloud (``fit_batch``'s ``rivals``): at each halving, a pair
     # whose best start's objective is this many times its cloud's best pair's stops there
     # (None: every pair runs to the end)
