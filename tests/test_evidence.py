@@ -94,7 +94,9 @@ class Recorder:
         self.names = {id(f): n for n, f in stage.fitters.items()}
         self.tried: set[str] = set()
 
-    def __call__(self, fitters, clouds, up, config, init=None, free_space=None, rivals=None):
+    def __call__(
+        self, fitters, clouds, up, config, init=None, free_space=None, rivals=None, support=None
+    ):
         from types import SimpleNamespace
 
         self.tried |= {self.names[id(f)] for f in fitters}

@@ -159,9 +159,12 @@ def _check_centred_on_the_rim(scene, result) -> None:
     bowl = result.child.mesh_trimesh()
     bowl.apply_transform(scene.camera_pose @ result.motion.as_array())
     # measured on seeds 0, 1, 3, 4, 5: 3.6-13.7 mm off the rim's centre, its bottom -0.9 to
-    # 2.5 mm from the rim's top
+    # 2.5 mm from the rim's top where the transfer put it. A bowl put on the mug's axis is let
+    # go higher, by the lift the result reports (refined_m: RELEASE_CLEARANCE_M and what
+    # cleared the fits): with the fits held to the table (2026-12-25) seeds 3 and 4 are, 5.7
+    # and 5.5 mm off the centre, their bottoms -0.9 and -2.4 mm from the rim before that lift
     assert np.linalg.norm(bowl.bounds.mean(0)[:2] - centre) < 0.03
-    assert -0.005 < bowl.bounds[0, 2] - top < 0.006
+    assert -0.005 < bowl.bounds[0, 2] - top - result.refined_m < 0.006
 
 
 def test_a_placement_demonstrated_on_one_frame_transfers_to_other_instances(tmp_path):

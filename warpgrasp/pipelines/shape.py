@@ -176,6 +176,12 @@ class ShapedObject:
     box_extents: np.ndarray | None = None
 
 
+def fit_score(observed_m: float) -> float:
+    """How well a fit explains an object named by fitting: 1 for a perfect fit, 0.37 at 3 mm
+    mean observed distance (``observed_m`` metres)."""
+    return float(np.exp(-observed_m * 1000.0 / 3.0))
+
+
 def support_of(obj: ObjectCloud) -> float | None:
     """The offset of the support plane ``obj`` is seen resting on (its fit stands there), or
     None (it stands on another object, or its base is hidden)."""
@@ -529,7 +535,7 @@ class ShapeStage:
             best_m = full_fits[(i, best)].observed_chamfer_m
             # named by fitting: the score says how well the model explains the observed points
             # (1 for a perfect fit, 0.37 at 3 mm mean distance)
-            scored = replace(objects[i], score=float(np.exp(-best_m * 1000.0 / 3.0)))
+            scored = replace(objects[i], score=fit_score(best_m))
             if best_m * 1000.0 > self.naming.unknown_above_mm:
                 result[i] = self._unknown(scored, "unknown", up)
             else:
@@ -540,7 +546,10 @@ class ShapeStage:
             # handle turned to where it is likeliest
             handled = {i: (c, full_fits[(i, c)]) for i, c in named_as.items() if c in self._handles}
             for i, fit in self.face_hidden_handles(handled, objects, up, refine).items():
-                result[i] = replace(result[i], fit=fit)
+                cloud = result[i].cloud
+                if i in shortlisted:  # named by fitting: its score follows the fit it carries
+                    cloud = replace(cloud, score=fit_score(fit.observed_chamfer_m))
+                result[i] = replace(result[i], cloud=cloud, fit=fit)
         return [result[i] for i in range(len(objects))]
 
     def _handleless_twin(
