@@ -210,8 +210,7 @@ def on_table(
     cam = frame.camera
     x = (cols - cam.cx) * depth / cam.fx
     y = (rows - cam.cy) * depth / cam.fy
-    n = plane.normal
-    height = x * n[0] + y * n[1] + depth * n[2] + plane.offset
+    height = plane.height(np.stack([x, y, depth], axis=-1))
     return (depth > 0) & (np.abs(height) <= TABLE_M)
 
 

@@ -534,7 +534,6 @@ class ShapeStage:
             best = self._handleless_twin(i, chosen[i][1], objects[i], full_fits)
             best_m = full_fits[(i, best)].observed_chamfer_m
             # named by fitting: the score says how well the model explains the observed points
-            # (1 for a perfect fit, 0.37 at 3 mm mean distance)
             scored = replace(objects[i], score=fit_score(best_m))
             if best_m * 1000.0 > self.naming.unknown_above_mm:
                 result[i] = self._unknown(scored, "unknown", up)

@@ -412,8 +412,8 @@ def _loss(
 ) -> torch.Tensor:
     """Per-start objective (S,) on each start's observed points and the model indices idx;
     ``free`` with the clouds' ``centres`` (B, 3) adds the free-space term, ``support`` the
-    support term. With ``backward``,
-    its gradient is accumulated into the start parameters' ``.grad``.
+    support term. With ``backward``, its gradient is accumulated into the start parameters'
+    ``.grad``.
 
     The gradient is written out (``_objective`` with respect to the model points, then
     ``_ModelStack.backward`` down to the parameters) and only the rotation's few small ops go
@@ -741,13 +741,17 @@ def fit_batch(
     )
 
     free = FreeSpaceBatch(free_space, DTYPE) if free_space is not None else None
-    floors = None
+    floors = None  # the support term's, and the same in float64 for the finish
+    up_n = floor = np.zeros(0)
     if support is not None and up is not None and any(d is not None for d in support):
         up_n = np.asarray(up, dtype=np.float64)  # a unit normal, as the plane's offset is
-        floor = [
-            np.nan if d is None else -(up_n @ c + d) for d, c in zip(support, centres, strict=True)
-        ]
-        floors = _Support(_tensor(up_n), _tensor(np.array(floor)))
+        floor = np.array(
+            [
+                np.nan if d is None else -(up_n @ c + d)
+                for d, c in zip(support, centres, strict=True)
+            ]
+        )
+        floors = _Support(_tensor(up_n), _tensor(floor))
     extra = (free, _tensor(np.stack(centres)), floors)
 
     def finish(jobs: list[tuple[int, list[int]]], rot: torch.Tensor, steps: int) -> list[ShapeFit]:
@@ -770,8 +774,8 @@ def fit_batch(
                     + cfg.size_weight * np.max((pts_full**2).sum(1))
                     + cfg.latent_prior * np.mean(z**2)
                 )
-                if floors is not None and np.isfinite(float(floors.floor[b])):
-                    gap = np.min(pts_full @ floors.up.numpy()) - float(floors.floor[b])
+                if floors is not None and np.isfinite(floor[b]):
+                    gap = np.min(pts_full @ up_n) - floor[b]
                     objective += cfg.support_weight * gap**2
                 scored.append((float(objective), s_i, float(d.mean())))
             loss_b, best, mean_d = min(scored)
