@@ -66,6 +66,41 @@ def test_pieces_of_one_object_parted_by_missing_depth_are_kept_together() -> Non
     assert alone[1] == 0 and alone[2] == 0
 
 
+def test_a_small_piece_beside_a_big_body_is_kept_and_a_speck_is_not() -> None:
+    # a mug's handle seen from 0.9 m, its roots lost to flying pixels: 30 voxels, 1.5% of a
+    # 10 cm body's, 27 mm from it (the rendered mug-on-tree frames' handles: 19-50 voxels,
+    # 1.4-3%, up to 27 mm); a 12-voxel speck 27 mm beyond the body's other edge
+    body = patch((0.0, 0.0, 0.70), 0.10)
+    handle = patch((0.125, 0.04, 0.70), 0.012)
+    speck = patch((0.0, 0.125, 0.70), 0.008)
+    parts = [body, handle, speck]
+    pts = np.vstack(parts)
+    owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+    kept = np.bincount(owner[clean_cloud(pts, D435_640)], minlength=len(parts))
+    share = kept / [len(p) for p in parts]
+    # measured: 92% of the body, 44% of the handle (the outlier test takes a piece's edges)
+    assert share[0] > 0.85 and share[1] > 0.3
+    assert share[2] == 0
+    # by share alone (the rule before) the handle is lost
+    alone = clean_cloud(pts, D435_640, CloudConfig(join_min_voxels=10**9))
+    assert not (owner[alone] == 1).any()
+
+
+def test_a_small_piece_seen_through_an_opening_of_the_body_stays_out() -> None:
+    # a container's rim as a ring, and inside its opening, 25 mm deeper, a 30-voxel piece of
+    # its floor (the mixed readings of a stereo shadow: on a rendered household mug such a
+    # piece turned its fit from 3.1 to 4.5 mm and its name to unknown): within the body's
+    # outline in the image, so it does not join; the same piece beside the ring does
+    ring = patch((0.0, 0.0, 0.70), 0.10)
+    ring = ring[(np.abs(ring[:, 0] - 0.05) > 0.02) | (np.abs(ring[:, 1] - 0.05) > 0.02)]
+    floor = patch((0.044, 0.044, 0.725), 0.012)
+    beside = patch((0.125, 0.044, 0.70), 0.012)
+    for piece, joins in ((floor, False), (beside, True)):
+        pts = np.vstack([ring, piece])
+        kept = clean_cloud(pts, D435_640)
+        assert (kept >= len(ring)).any() == joins
+
+
 def test_cleaning_caps_a_big_object_at_max_points_and_still_drops_its_outliers() -> None:
     rng = np.random.default_rng(1)
     # a 20 x 20 cm plate 70 cm away, 1 mm apart (40,000 points), and 30 points 2 cm above it

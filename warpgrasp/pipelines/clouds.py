@@ -41,7 +41,11 @@ class CloudConfig:
     # this far from it (a mug's inside and its outer wall, parted by the rim's missing depth;
     # see joined_clusters). None: the dominant cluster alone.
     join_min_share: float | None = 0.03
-    join_gap_m: float = 0.025
+    # ... or at least this many voxels, whatever their share: a mug's handle seen at 0.9 m is
+    # 19-50 voxels beside a 1,300-1,750-voxel body (1.4-3%), its roots lost to the silhouette's
+    # flying pixels, its outer arc 2-27 mm from the body (see joined_clusters)
+    join_min_voxels: int = 15
+    join_gap_m: float = 0.03
     outlier_neighbours: int = 16
     outlier_std: float = 2.5
     max_points: int = 4000
@@ -131,24 +135,47 @@ def joined_clusters(centres: np.ndarray, labels: np.ndarray, config: CloudConfig
     voxels, 6 mm), and the dominant piece alone gave the fit no handle: yaw errors of 90-150
     degrees with the handle in view. On the annotated real frames two objects gain a piece
     (737 voxels beside 1,310, 454 beside 3,161) and no name changes; the pieces left out
-    there are specks (under 3%) or 4-10 cm away."""
-    from scipy.spatial import cKDTree
+    there are specks (under 3%) or 4-10 cm away.
+
+    A piece under the share joins too when it holds at least ``join_min_voxels``: on the 30
+    rendered mug-on-tree frames of bench/placement.py a handle in full view was such a piece
+    (19-50 voxels, 1.4-3% of the body, up to 27 mm away); given no handle, the fits of two
+    of them were turned 36 and 55 degrees off. Specks (DBSCAN's 8 to 14 voxels) stay out, and
+    so does a small piece that lies within the dominant piece's outline in the image: what an
+    opening shows of a container's floor past a stereo shadow (a rendered household mug's, 96
+    voxels, took its fit from 3.1 to 4.5 mm and its name to unknown). On the annotated real
+    frames no name changes."""
+    from scipy.spatial import Delaunay, QhullError, cKDTree
 
     sizes = np.bincount(labels[labels >= 0])
     dominant = int(sizes.argmax())
     keep = labels == dominant
     if config.join_min_share is None:
         return keep
-    big = np.flatnonzero(sizes >= config.join_min_share * sizes[dominant])
+    share = sizes >= config.join_min_share * sizes[dominant]
+    big = np.flatnonzero(share | (sizes >= config.join_min_voxels))
     others = [k for k in big if k != dominant]
     if not others:
         return keep
     tree = cKDTree(centres[keep])
+    body = centres[keep]
+    hull: Delaunay | None = None  # the dominant piece's outline in the image (x/z, y/z)
     for k in others:
         mine = labels == k
         gap = tree.query(centres[mine], distance_upper_bound=config.join_gap_m)[0].min()
-        if gap <= config.join_gap_m:
-            keep |= mine
+        if gap > config.join_gap_m:
+            continue
+        if not share[k]:  # a small piece: not one within the body's outline
+            if hull is None:
+                try:
+                    hull = Delaunay(body[:, :2] / body[:, 2:])
+                except QhullError:  # the body seen edge-on, a line: it encloses nothing
+                    keep |= mine
+                    continue
+            inside = hull.find_simplex(centres[mine, :2] / centres[mine, 2:]) >= 0
+            if inside.mean() > 0.5:
+                continue
+        keep |= mine
     return keep
 
 
