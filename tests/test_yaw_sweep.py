@@ -149,3 +149,27 @@ def test_a_fit_made_elsewhere_settles_its_yaw_as_the_shape_stage_does(
     # measured: 2.2 degrees from the way away (the search's own fit 7.6)
     assert off_deg(handle_yaw_deg(settled.pose), away_deg) < 5.0
     assert stage.settle_yaw("can", fit, cloud, UP) is fit  # no handle, no sweep: as it was
+
+
+def test_the_sweep_takes_no_yaw_that_puts_an_unseen_handle_in_view(stage, mug_view) -> None:
+    # the camera is at the cloud frame's origin: a handle turned towards it, where the cloud
+    # has none of it, would be in view, so the sweep does not take that yaw; the right fit's
+    # handle (seen) and one turned away from the camera (hidden) are yaws it may take
+    refine = replace(REFINE_FIT, mode="upright")
+    right = fit_batch(
+        [stage.fitters["mug"]], [mug_view.points], UP, replace(refine, coarse_steps=60), None
+    )[0]
+    centre = right.pose[:3, 3]
+    to_camera = np.degrees(np.arctan2(-centre[1], -centre[0]))
+
+    def facing(deg: float):
+        pose = right.pose.copy()
+        pose[:3, :3] = axis_angle(UP, np.radians(deg - handle_yaw_deg(right.pose))) @ pose[:3, :3]
+        turned = pose[:3, :3] @ right.pose[:3, :3].T
+        completed = (right.completed - centre) @ turned.T + centre
+        return replace(right, pose=pose, completed=completed)
+
+    assert not stage._unseen_in_view("mug", right, mug_view.points)
+    assert stage._unseen_in_view("mug", facing(to_camera), mug_view.points)
+    assert not stage._unseen_in_view("mug", facing(to_camera + 180.0), mug_view.points)
+    assert not stage._unseen_in_view("can", facing(to_camera), mug_view.points)  # no handle

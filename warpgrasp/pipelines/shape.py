@@ -148,8 +148,17 @@ class NamingConfig:
     refine_fit: FitConfig | None = REFINE_FIT
     # an upright fit of a category with no yaw symmetry (a mug: its handle) is refined again
     # from this many yaws, evenly spaced from its own, and the lowest objective kept (0 or 1:
-    # no sweep). See ShapeStage.sweep_yaw.
-    yaw_sweep: int = 6
+    # no sweep). See ShapeStage.sweep_yaw. A handle seen as a small piece has a basin about
+    # 30 degrees wide: on the 30 rendered mug-on-tree frames (SYNTHETIC) 6 yaws missed it on
+    # two mugs with the handle in view (85 and 60 degrees off; 3 and 2 from 12 yaws; mugs
+    # over 30 degrees off 5 -> 3 of 29). The sweep took 0.35 -> 0.51 s on tabletop_00.
+    yaw_sweep: int = 12
+    # ... where no yaw but the fit's own is taken that puts the handle on the camera's side
+    # with under this share of it near the cloud: there it would be in view. A cup's cloud
+    # (no free space given) was explained that way, 0.0 of the handle seen; a handle in view
+    # at the right yaw had 0.18 (a rendered mug-on-tree frame), so the bar is well below
+    # handle_seen_min.
+    sweep_unseen_below: float = 0.05
     sweep_fit: FitConfig = SWEEP_FIT  # the short refinement from each yaw of the sweep
     # a handled category (a mug) whose fitted handle has under this share of its points near
     # the cloud is named as its handleless twin (a cup) when that fits within the ratio
@@ -174,6 +183,13 @@ class ShapedObject:
     fit: ShapeFit | None  # None: no category explained it
     box_pose: np.ndarray | None = None  # (4, 4) oriented box on the table, for unknown objects
     box_extents: np.ndarray | None = None
+
+
+def _handle_towards_camera(fit: ShapeFit, handle: np.ndarray) -> bool:
+    """Does the fit's handle (``handle``: its indices in ``fit.completed``) point to the
+    camera's side of its body (the camera at the cloud frame's origin)?"""
+    towards = fit.completed[handle].mean(axis=0) - fit.pose[:3, 3]
+    return bool(towards @ fit.pose[:3, 3] < 0.0)
 
 
 def fit_score(observed_m: float) -> float:
@@ -350,10 +366,28 @@ class ShapeStage:
         moved = []  # (object, category, its fit, the short fit from the best other yaw)
         for n, (i, cat, fit) in enumerate(jobs):
             mine = short[n * k : (n + 1) * k]
-            best = int(np.argmin([f.loss for f in mine]))
+            # another yaw is no handle's basin where it puts the handle, unseen, on the
+            # camera's side of the body (it would be in view there): a cup's cloud, which a
+            # mug explains with its handle where nothing was seen, turned to a mug that way
+            losses = [
+                f.loss if j == 0 or not self._unseen_in_view(cat, f, objects[i].points) else np.inf
+                for j, f in enumerate(mine)
+            ]
+            best = int(np.argmin(losses))
             if best != 0:
                 moved.append((i, cat, fit, mine[best]))
         return self._refined_from(moved, objects, up, refine, 1.0)
+
+    def _unseen_in_view(self, category: str, fit: ShapeFit, points: np.ndarray) -> bool:
+        """Does ``fit`` put its handle (a handled category's) on the camera's side of its body
+        (the camera at the cloud frame's origin), where the cloud shows next to nothing of it
+        (``sweep_unseen_below``)?"""
+        handle = self._handles.get(category)
+        if handle is None or len(handle) == 0:
+            return False
+        if handle_seen(fit.completed, handle, points) >= self.naming.sweep_unseen_below:
+            return False
+        return _handle_towards_camera(fit, handle)
 
     def _refined_from(
         self,
@@ -575,9 +609,7 @@ class ShapeStage:
         # poor fit, not a hidden handle: only one behind the body is (the camera at the cloud
         # frame's origin). On a real frame (tabletop_02) a mug's fit had its handle there,
         # unseen, and the cup fitted within 6%.
-        fit = fits[(i, best)]
-        towards = fit.completed[handle].mean(axis=0) - fit.pose[:3, 3]
-        if towards @ fit.pose[:3, 3] < 0.0:
+        if _handle_towards_camera(fits[(i, best)], handle):
             return best
         near = fits[(i, twin)].observed_chamfer_m <= ratio * fits[(i, best)].observed_chamfer_m
         return twin if near else best
