@@ -41,11 +41,13 @@ class CloudConfig:
     # this far from it (a mug's inside and its outer wall, parted by the rim's missing depth;
     # see joined_clusters). None: the dominant cluster alone.
     join_min_share: float | None = 0.03
-    # ... or at least this many voxels, whatever their share: a mug's handle seen at 0.9 m is
-    # 19-50 voxels beside a 1,300-1,750-voxel body (1.4-3%), its roots lost to the silhouette's
-    # flying pixels, its outer arc 2-27 mm from the body (see joined_clusters)
+    join_gap_m: float = 0.025
+    # ... or at least this many voxels, whatever their share, within join_small_gap_m: a mug's
+    # handle seen at 0.9 m is 19-50 voxels beside a 1,300-1,750-voxel body (1.4-3%), its roots
+    # lost to the silhouette's flying pixels, its outer arc 2-27 mm from the body (see
+    # joined_clusters). A big piece 26 mm away was a bowl's side resting on a mug.
     join_min_voxels: int = 15
-    join_gap_m: float = 0.03
+    join_small_gap_m: float = 0.03
     outlier_neighbours: int = 16
     outlier_std: float = 2.5
     max_points: int = 4000
@@ -137,9 +139,10 @@ def joined_clusters(centres: np.ndarray, labels: np.ndarray, config: CloudConfig
     (737 voxels beside 1,310, 454 beside 3,161) and no name changes; the pieces left out
     there are specks (under 3%) or 4-10 cm away.
 
-    A piece under the share joins too when it holds at least ``join_min_voxels``: on the 30
-    rendered mug-on-tree frames of bench/placement.py a handle in full view was such a piece
-    (19-50 voxels, 1.4-3% of the body, up to 27 mm away); given no handle, the fits of two
+    A piece under the share joins too when it holds at least ``join_min_voxels`` and lies
+    within ``join_small_gap_m``: on the 30 rendered mug-on-tree frames of bench/placement.py
+    a handle in full view was such a piece (19-50 voxels, 1.4-3% of the body, up to 27 mm
+    away); given no handle, the fits of two
     of them were turned 36 and 55 degrees off. Specks (DBSCAN's 8 to 14 voxels) stay out, and
     so does a small piece that lies within the dominant piece's outline in the image: what an
     opening shows of a container's floor past a stereo shadow (a rendered household mug's, 96
@@ -162,8 +165,9 @@ def joined_clusters(centres: np.ndarray, labels: np.ndarray, config: CloudConfig
     hull: Delaunay | None = None  # the dominant piece's outline in the image (x/z, y/z)
     for k in others:
         mine = labels == k
-        gap = tree.query(centres[mine], distance_upper_bound=config.join_gap_m)[0].min()
-        if gap > config.join_gap_m:
+        reach = config.join_gap_m if share[k] else config.join_small_gap_m
+        gap = tree.query(centres[mine], distance_upper_bound=reach)[0].min()
+        if gap > reach:
             continue
         if not share[k]:  # a small piece: not one within the body's outline
             if hull is None:
