@@ -142,13 +142,12 @@ def joined_clusters(centres: np.ndarray, labels: np.ndarray, config: CloudConfig
     A piece under the share joins too when it holds at least ``join_min_voxels`` and lies
     within ``join_small_gap_m``: on the 30 rendered mug-on-tree frames of bench/placement.py
     a handle in full view was such a piece (19-50 voxels, 1.4-3% of the body, up to 27 mm
-    away); given no handle, the fits of two
-    of them were turned 36 and 55 degrees off. Specks (DBSCAN's 8 to 14 voxels) stay out, and
-    so does a small piece that lies within the dominant piece's outline in the image: what an
-    opening shows of a container's floor past a stereo shadow (a rendered household mug's, 96
-    voxels, took its fit from 3.1 to 4.5 mm and its name to unknown). On the annotated real
-    frames no name changes."""
-    from scipy.spatial import Delaunay, QhullError, cKDTree
+    away); given no handle, the fits of two of them were turned 36 and 55 degrees off. Specks
+    (DBSCAN's 8 to 14 voxels) stay out, and so does a small piece that lies within the
+    dominant piece's outline in the image: what an opening shows of a container's floor past
+    a stereo shadow (a rendered household mug's, 96 voxels, took its fit from 3.1 to 4.5 mm
+    and its name to unknown). On the annotated real frames no name changes."""
+    from scipy.spatial import cKDTree
 
     sizes = np.bincount(labels[labels >= 0])
     dominant = int(sizes.argmax())
@@ -160,27 +159,30 @@ def joined_clusters(centres: np.ndarray, labels: np.ndarray, config: CloudConfig
     others = [k for k in big if k != dominant]
     if not others:
         return keep
-    tree = cKDTree(centres[keep])
     body = centres[keep]
-    hull: Delaunay | None = None  # the dominant piece's outline in the image (x/z, y/z)
+    tree = cKDTree(body)
     for k in others:
         mine = labels == k
         reach = config.join_gap_m if share[k] else config.join_small_gap_m
         gap = tree.query(centres[mine], distance_upper_bound=reach)[0].min()
         if gap > reach:
             continue
-        if not share[k]:  # a small piece: not one within the body's outline
-            if hull is None:
-                try:
-                    hull = Delaunay(body[:, :2] / body[:, 2:])
-                except QhullError:  # the body seen edge-on, a line: it encloses nothing
-                    keep |= mine
-                    continue
-            inside = hull.find_simplex(centres[mine, :2] / centres[mine, 2:]) >= 0
-            if inside.mean() > 0.5:
-                continue
+        if not share[k] and _mostly_within_outline(centres[mine], body):
+            continue  # a small piece seen through an opening of the body
         keep |= mine
     return keep
+
+
+def _mostly_within_outline(piece: np.ndarray, body: np.ndarray) -> bool:
+    """Do most of ``piece``'s points (P, 3) lie within ``body``'s (B, 3) outline in the image
+    (the hull of their rays x/z, y/z)? A body seen edge-on, a line, encloses nothing."""
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
+        hull = Delaunay(body[:, :2] / body[:, 2:])
+    except QhullError:
+        return False
+    return bool((hull.find_simplex(piece[:, :2] / piece[:, 2:]) >= 0).mean() > 0.5)
 
 
 def auto_voxel(points: np.ndarray, camera: CameraIntrinsics) -> float:

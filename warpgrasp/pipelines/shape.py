@@ -383,11 +383,9 @@ class ShapeStage:
         (the camera at the cloud frame's origin), where the cloud shows next to nothing of it
         (``sweep_unseen_below``)?"""
         handle = self._handles.get(category)
-        if handle is None or len(handle) == 0:
-            return False
-        if handle_seen(fit.completed, handle, points) >= self.naming.sweep_unseen_below:
-            return False
-        return _handle_towards_camera(fit, handle)
+        if handle is None or len(handle) == 0 or not _handle_towards_camera(fit, handle):
+            return False  # the cheap test first: handle_seen builds a tree of the cloud
+        return handle_seen(fit.completed, handle, points) < self.naming.sweep_unseen_below
 
     def _refined_from(
         self,
